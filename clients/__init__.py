@@ -1,0 +1,1 @@
+"""Clients of the server: the Python client, the fleet replay tool and the load tester."""

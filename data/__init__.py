@@ -1,0 +1,1 @@
+"""The synthetic driving world and drive logs in nuScenes format."""

@@ -1,0 +1,1 @@
+"""Evaluation: the paper's open-loop metrics and closed-loop driving."""

@@ -1,0 +1,1 @@
+"""Streaming end-to-end training of DriveMamba."""
