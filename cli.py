@@ -1,17 +1,25 @@
 """The ``drivemamba`` command line: one sub-command per job.
 
-Each sub-command imports its module only when it runs, so ``drivemamba --help`` stays fast and
-a job's heavy dependencies load only for that job.
+Each package that owns a job has a ``commands.py`` with ``register(subparsers)``, which adds its
+sub-commands; a sub-command imports its heavy modules only when it runs, so ``drivemamba --help``
+stays fast.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import platform
 import sys
 from collections.abc import Sequence
 
 from drivemamba import __version__
+
+# The packages whose commands.py adds sub-commands, in the order --help lists them.
+COMMAND_MODULES = (
+    "drivemamba.data.commands",
+    "drivemamba.bench.commands",
+)
 
 
 def _cmd_version(args: argparse.Namespace) -> int:
@@ -25,12 +33,6 @@ def _cmd_version(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    from drivemamba.bench import run_suite
-
-    return run_suite(args)
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="drivemamba",
@@ -38,15 +40,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"drivemamba {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
-
     version = commands.add_parser("version", help="print the versions and the usable scan backends")
     version.set_defaults(func=_cmd_version)
-
-    bench = commands.add_parser("bench", help="run a benchmark suite and print its table")
-    from drivemamba.bench import add_arguments as add_bench_arguments
-
-    add_bench_arguments(bench)
-    bench.set_defaults(func=_cmd_bench)
+    for module_name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as error:
+            if error.name != module_name:  # a real missing dependency, not a package without commands
+                raise
+            continue
+        module.register(commands)
     return parser
 
 
