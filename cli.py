@@ -24,7 +24,6 @@ COMMAND_MODULES = (
 
 def _cmd_version(args: argparse.Namespace) -> int:
     import torch
-
     from drivemamba.model.ssm import available_backends
 
     print(f"drivemamba {__version__}")

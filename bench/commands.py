@@ -1,0 +1,26 @@
+"""The ``drivemamba bench`` sub-command and its suites."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.suite == "scan":
+        from drivemamba.bench import scan
+
+        return scan.run(args.lengths, args.d, args.n, args.batch, args.reference_prefix, args.repeats)
+    raise SystemExit(f"unknown suite {args.suite!r}")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    bench = subparsers.add_parser("bench", help="run a benchmark suite and print its table")
+    suites = bench.add_subparsers(dest="suite", metavar="SUITE", required=True)
+    scan = suites.add_parser("scan", help="the selective-scan backends side by side")
+    scan.add_argument("--lengths", type=int, nargs="+", default=[1024, 4096, 8192])
+    scan.add_argument("--d", type=int, default=512, help="channels")
+    scan.add_argument("--n", type=int, default=16, help="state size N")
+    scan.add_argument("--batch", type=int, default=1)
+    scan.add_argument("--reference-prefix", type=int, default=512, help="steps the reference runs")
+    scan.add_argument("--repeats", type=int, default=3)
+    bench.set_defaults(func=_run)

@@ -1,0 +1,404 @@
+/* The selective scan on the CPU: a fused forward and a fused backward kernel, float32.
+ *
+ * Per (batch b, channel c), over time t (the maths of mamba_ssm's selective_scan_fn):
+ *
+ *     dt_t  = softplus(delta_t + bias)          (bias and softplus optional)
+ *     x_t   = exp(dt_t * A) * x_{t-1} + dt_t * u_t * B_t        x_{-1} = 0,  x_t in R^N
+ *     y_t   = <C_t, x_t> + D * u_t              (D optional)
+ *     out_t = y_t * silu(z_t)                   (z optional)
+ *
+ * Layouts (all contiguous):  u, delta, z, out : [batch, d, L]   A : [d, N]   B, C : [batch, L, N]
+ * (B and C transposed by the caller, so that the N values of one step are adjacent)   D, bias : [d].
+ * N must be a multiple of 8: the caller pads A with 0 and B, C with 0 (a state that starts at 0,
+ * never decays and is never read).
+ *
+ * Speed: one pass over time per channel. The state x (N floats) stays in registers as vectors of
+ * 8 floats (GCC/Clang vector extensions: AVX on x86-64 with -march=native, NEON pairs on ARM);
+ * exponentials are computed on whole vectors by branch-free arithmetic (vexp2); the per-step
+ * elementwise work (softplus, gate) runs in vectorised passes over a channel's time steps before
+ * and after the recurrence; OpenMP threads split the channels. Denormals are flushed to zero
+ * inside the kernels: a decaying state would otherwise crawl through the slow denormal path. The
+ * vector code is written out because GCC does not vectorise the scalar form (the clamps inside
+ * an exp become branches).
+ */
+#include <omp.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#if defined(__SSE__)
+#include <xmmintrin.h>
+#endif
+#if defined(__AVX__)
+#include <immintrin.h>
+#endif
+
+#define VW 8          /* floats per vector */
+#define MAX_STATE 256 /* largest N */
+#define BWD_CHUNK 64  /* time steps whose states the backward pass holds at once */
+#define LOG2E 1.44269504088896341f
+
+typedef float vf __attribute__((vector_size(VW * 4)));
+typedef int32_t vi __attribute__((vector_size(VW * 4)));
+typedef float vf_unaligned __attribute__((vector_size(VW * 4), aligned(4)));
+typedef float vf4 __attribute__((vector_size(16)));
+
+static inline vf load(const float *p) { return *(const vf_unaligned *)p; }
+static inline void store(float *p, vf v) { *(vf_unaligned *)p = v; }
+static inline vf splat(float x) { return (vf){0} + x; }
+
+/* The lane sums of eight vectors, as one vector: r[i] = sum of a[i]'s lanes. Three rounds of
+ * pairwise adds (7 adds, 14 shuffles), against 8 separate horizontal sums (~50 operations). */
+static inline vf hsum8(const vf *a) {
+#define PAIRS(x, y) (__builtin_shufflevector(x, y, 0, 8, 2, 10, 4, 12, 6, 14) + \
+                     __builtin_shufflevector(x, y, 1, 9, 3, 11, 5, 13, 7, 15))
+#define QUADS(x, y) (__builtin_shufflevector(x, y, 0, 1, 8, 9, 4, 5, 12, 13) + \
+                     __builtin_shufflevector(x, y, 2, 3, 10, 11, 6, 7, 14, 15))
+#define HALVES(x, y) (__builtin_shufflevector(x, y, 0, 1, 2, 3, 8, 9, 10, 11) + \
+                      __builtin_shufflevector(x, y, 4, 5, 6, 7, 12, 13, 14, 15))
+    const vf p01 = PAIRS(a[0], a[1]), p23 = PAIRS(a[2], a[3]), p45 = PAIRS(a[4], a[5]), p67 = PAIRS(a[6], a[7]);
+    return HALVES(QUADS(p01, p23), QUADS(p45, p67));
+#undef PAIRS
+#undef QUADS
+#undef HALVES
+}
+
+static inline float hsum(vf v) { /* the sum of the 8 lanes, by halving */
+    vf4 s = __builtin_shufflevector(v, v, 0, 1, 2, 3) + __builtin_shufflevector(v, v, 4, 5, 6, 7);
+    s += __builtin_shufflevector(s, s, 2, 3, 0, 1);
+    s += __builtin_shufflevector(s, s, 1, 0, 3, 2);
+    return s[0];
+}
+
+#if defined(__AVX__)
+static inline vf vmax(vf a, vf b) { return (vf)_mm256_max_ps((__m256)a, (__m256)b); }
+static inline vf vmin(vf a, vf b) { return (vf)_mm256_min_ps((__m256)a, (__m256)b); }
+static inline vf vrecip(vf x) { /* 12-bit estimate and one Newton step: ~23 bits, no division */
+    const vf r = (vf)_mm256_rcp_ps((__m256)x);
+    return r * (2.0f - x * r);
+}
+#else
+static inline vf vrecip(vf x) { return 1.0f / x; }
+static inline vf vmax(vf a, vf b) { const vi m = a < b; return (vf)(((vi)a & ~m) | ((vi)b & m)); }
+static inline vf vmin(vf a, vf b) { const vi m = a > b; return (vf)(((vi)a & ~m) | ((vi)b & m)); }
+#endif
+
+/* 2^t on a vector; exp(x) is vexp2(x * LOG2E), and the decays fold LOG2E into A once.
+ * t = k + f with k = round(t) and |f| <= 1/2; 2^f = 1 + f q(f) with q of degree 4 fitted for
+ * relative error (2^f within 2.5e-7, q within 5.3e-7, in float32); 2^k is added straight into
+ * the exponent bits. The constant term is exactly 1, so a decay's error shrinks with |f|: a slow
+ * decay applied over its ~1/|f| steps of memory drifts by at most ~q's error, not by ~L ulps,
+ * and dt = 0 (a masked token) gives exactly 1. The input is
+ * clamped to [-125, 127], so nothing overflows; 2^-125 stands in for a true underflow (anything
+ * it multiplies is flushed to zero soon after). 13 vector operations, no branch, no call. */
+static inline __attribute__((always_inline)) vf vexp2_in_range(vf t) { /* t in [-125, 127] */
+    const float magic = 12582912.0f; /* 1.5 * 2^23: adding it rounds to an integer */
+    const vf shifted = t + magic; /* round(t) sits in the low mantissa bits */
+    const vf f = t - (shifted - magic);
+    vf q = splat(1.333353575e-03f);
+    q = q * f + 9.666245431e-03f;
+    q = q * f + 5.550500378e-02f;
+    q = q * f + 2.402235121e-01f;
+    q = q * f + 6.931471229e-01f;
+    const vf p = q * f + 1.0f;
+    return (vf)((vi)p + ((vi)shifted << 23)); /* p * 2^round(t); the magic's bits shift out */
+}
+
+static inline vf vexp2(vf t) { return vexp2_in_range(vmin(vmax(t, splat(-125.0f)), splat(127.0f))); }
+
+/* The decay 2^(a * dt) of the recurrence; the clamp is skipped where the caller has checked
+ * that |a * dt| <= 125 over the whole channel (the common case: dt and |A| are small). */
+static inline __attribute__((always_inline)) vf decay(vf a, float dt, int clamp) {
+    return clamp ? vexp2(a * dt) : vexp2_in_range(a * dt);
+}
+
+/* Whether some |A log2(e) * dt| over a channel can leave [-125, 125]. */
+static int needs_clamp(const float *A, int64_t N, const float *dt, int64_t L) {
+    float a_max = 0.0f, dt_max = 0.0f;
+    for (int64_t n = 0; n < N; ++n) a_max = A[n] > a_max ? A[n] : (-A[n] > a_max ? -A[n] : a_max);
+    for (int64_t t = 0; t < L; ++t) dt_max = dt[t] > dt_max ? dt[t] : (-dt[t] > dt_max ? -dt[t] : dt_max);
+    return !(a_max * LOG2E * dt_max <= 125.0f); /* also true for NaN */
+}
+
+/* sigmoid(x) = 1 / (1 + e^-x); the clamp inside vexp2 keeps it in [0, 1]. */
+static inline vf vsigmoid(vf x) { return vrecip(1.0f + vexp2(x * -LOG2E)); }
+
+/* softplus(x) = max(x, 0) + log1p(e^-|x|). With e = e^-|x| in (0, 1] and s = e / (2 + e) in
+ * (0, 1/3], log1p(e) = 2 atanh(s) = 2 (s + s^3/3 + ... + s^11/11), truncation below 1e-7; s is
+ * formed from e directly, so small e keep their precision. */
+static inline vf vsoftplus(vf x) {
+    const vf e = vexp2(vmin(x, -x) * LOG2E);
+    const vf s = e * vrecip(2.0f + e), s2 = s * s;
+    vf p = splat(1.0f / 11.0f);
+    p = p * s2 + 1.0f / 9.0f;
+    p = p * s2 + 1.0f / 7.0f;
+    p = p * s2 + 1.0f / 5.0f;
+    p = p * s2 + 1.0f / 3.0f;
+    p = p * s2 + 1.0f;
+    return vmax(x, splat(0.0f)) + 2.0f * s * p;
+}
+
+static inline unsigned int enter_ftz(void) {
+#if defined(__SSE__)
+    const unsigned int old = _mm_getcsr();
+    _mm_setcsr(old | 0x8040); /* flush-to-zero and denormals-are-zero */
+    return old;
+#else
+    return 0;
+#endif
+}
+
+static inline void leave_ftz(unsigned int old) {
+#if defined(__SSE__)
+    _mm_setcsr(old);
+#else
+    (void)old;
+#endif
+}
+
+/* A channel's optional inputs and scalars, so the per-channel functions take one argument. */
+typedef struct {
+    const float *bias, *D, *z; /* bias, D: [d] (read at this channel), z: [L] or NULL */
+    int softplus;
+    int64_t c; /* the channel index */
+} options;
+
+/* dt for a channel's L steps into dt_out (vectorised over time; a scalar tail). With the
+ * softplus, also its derivative sigmoid(delta + bias) into slope (when slope is not NULL). */
+static void channel_dt(const float *delta, const options *o, int64_t L, float *dt_out, float *slope) {
+    const float bias = o->bias ? o->bias[o->c] : 0.0f;
+    int64_t t = 0;
+    for (; t + VW <= L; t += VW) {
+        const vf v = load(delta + t) + bias;
+        store(dt_out + t, o->softplus ? vsoftplus(v) : v);
+        if (slope) store(slope + t, o->softplus ? vsigmoid(v) : splat(1.0f));
+    }
+    for (; t < L; ++t) { /* the tail, through one padded vector */
+        const vf v = splat(delta[t] + bias);
+        dt_out[t] = o->softplus ? vsoftplus(v)[0] : v[0];
+        if (slope) slope[t] = o->softplus ? vsigmoid(v)[0] : 1.0f;
+    }
+}
+
+/* One channel forward: the recurrence, then D and the gate. ypre (if not NULL) receives y before
+ * the gate, which the backward pass needs when z is given. Inlined with a constant number of
+ * state vectors V = N / 8 where the caller knows it, so the loops over the state unroll. */
+static inline __attribute__((always_inline)) void channel_fwd(
+    const float *restrict u, const float *restrict dt, const float *restrict A, const float *restrict B,
+    const float *restrict C, const options *o, float *restrict out, float *restrict ypre, int64_t L, int V,
+    int clamp) {
+    vf x[MAX_STATE / VW], a[MAX_STATE / VW];
+    for (int j = 0; j < V; ++j) {
+        x[j] = splat(0.0f);
+        a[j] = load(A + j * VW) * LOG2E;
+    }
+    vf acc[VW]; /* <C_t, x_t> as lanes, for 8 steps; summed together by hsum8 */
+    for (int64_t t = 0; t < L; ++t) {
+        const float dt_t = dt[t], du = dt_t * u[t];
+        const float *Bt = B + t * V * VW, *Ct = C + t * V * VW;
+        vf y = splat(0.0f);
+        for (int j = 0; j < V; ++j) {
+            x[j] = decay(a[j], dt_t, clamp) * x[j] + load(Bt + j * VW) * du;
+            y += load(Ct + j * VW) * x[j];
+        }
+        acc[t % VW] = y;
+        if (t % VW == VW - 1) store(out + t - (VW - 1), hsum8(acc));
+    }
+    for (int64_t t = L - L % VW; t < L; ++t) out[t] = hsum(acc[t % VW]);
+    const float D = o->D ? o->D[o->c] : 0.0f;
+    for (int64_t t = 0; t < L; ++t) out[t] += D * u[t];
+    if (!o->z) return;
+    if (ypre) memcpy(ypre, out, sizeof(float) * (size_t)L);
+    int64_t t = 0;
+    for (; t + VW <= L; t += VW) {
+        const vf z = load(o->z + t);
+        store(out + t, load(out + t) * z * vsigmoid(z));
+    }
+    for (; t < L; ++t) out[t] *= o->z[t] * vsigmoid(splat(o->z[t]))[0];
+}
+
+/* bias, D, z may be NULL; ypre may be NULL (else [batch, d, L], written when z is given). */
+int drivemamba_scan_fwd(const float *u, const float *delta, const float *A, const float *B, const float *C,
+                        const float *D, const float *z, const float *bias, int softplus, float *out,
+                        float *ypre, int64_t batch, int64_t d, int64_t L, int64_t N, int n_threads) {
+    if (N > MAX_STATE || N % VW != 0) return 1;
+    const int V = (int)(N / VW);
+    int failed = 0;
+#pragma omp parallel num_threads(n_threads)
+    {
+        const unsigned int csr = enter_ftz();
+        float *dt = malloc(sizeof(float) * (size_t)(L > 0 ? L : 1));
+        if (!dt) {
+#pragma omp atomic write
+            failed = 1;
+        }
+#pragma omp for schedule(static)
+        for (int64_t bc = 0; bc < batch * d; ++bc) {
+            if (!dt) continue;
+            const int64_t b = bc / d, c = bc % d, o = bc * L, bo = b * L * N;
+            const options opt = {bias, D, z ? z + o : NULL, softplus, c};
+            channel_dt(delta + o, &opt, L, dt, NULL);
+            float *yp = ypre ? ypre + o : NULL;
+            const int clamp = needs_clamp(A + c * N, N, dt, L);
+            /* constant V and clamp for the common shapes, so that their loops unroll */
+            if (V == 2 && !clamp)
+                channel_fwd(u + o, dt, A + c * N, B + bo, C + bo, &opt, out + o, yp, L, 2, 0);
+            else if (V == 2)
+                channel_fwd(u + o, dt, A + c * N, B + bo, C + bo, &opt, out + o, yp, L, 2, 1);
+            else
+                channel_fwd(u + o, dt, A + c * N, B + bo, C + bo, &opt, out + o, yp, L, V, 1);
+        }
+        free(dt);
+        leave_ftz(csr);
+    }
+    return failed ? 2 : 0;
+}
+
+/* Per-thread scratch of the backward pass. */
+typedef struct {
+    float *dt, *slope, *g;  /* [L]: dt, d(dt)/d(delta), dLoss/d(y before D and the gate) */
+    vf *starts, *xs, *as;   /* chunk start states [n_chunks][V], a chunk's states and decays */
+} scratch;
+
+/* One channel backward, given g_out = dLoss/dout. First the gate: g = g_out * silu(z) and
+ * dz = g_out * ypre * silu'(z). The recurrence's states are needed in reverse order: a forward
+ * pass keeps the state entering every BWD_CHUNK steps; then the chunks are visited last to
+ * first, each recomputing its states and decays into buffers that stay in L1, and running the
+ * adjoint h_{t-1} = a_t * (h_t + g_t C_t) through them. dB and dC are summed over channels, so
+ * they go to this thread's own buffers; dA, dD and dbias to this channel's entries, which only
+ * this thread writes. */
+static inline __attribute__((always_inline)) void channel_bwd(
+    const float *restrict u, const float *restrict delta, const float *restrict A, const float *restrict B,
+    const float *restrict C, const options *o, const float *restrict ypre, const float *restrict g_out,
+    float *restrict du, float *restrict ddelta, float *restrict dz, float *restrict dA, float *restrict dD,
+    float *restrict dbias, float *restrict dB, float *restrict dC, scratch *s, int64_t L, int V) {
+    const int64_t n_chunks = (L + BWD_CHUNK - 1) / BWD_CHUNK, N = (int64_t)V * VW;
+    float *restrict dt = s->dt, *restrict g = s->g;
+    channel_dt(delta, o, L, dt, s->slope);
+    for (int64_t t = 0; t < L; ++t) {
+        if (o->z) {
+            const float z = o->z[t], sig = vsigmoid(splat(z))[0];
+            g[t] = g_out[t] * z * sig;
+            dz[t] = g_out[t] * ypre[t] * sig * (1.0f + z * (1.0f - sig));
+        } else {
+            g[t] = g_out[t];
+        }
+    }
+
+    vf x[MAX_STATE / VW], h[MAX_STATE / VW], dA_acc[MAX_STATE / VW];
+    vf A_row[MAX_STATE / VW], a_row[MAX_STATE / VW]; /* A, and A log2(e) for vexp2 */
+    for (int j = 0; j < V; ++j) {
+        x[j] = h[j] = dA_acc[j] = splat(0.0f);
+        A_row[j] = load(A + j * VW);
+        a_row[j] = A_row[j] * LOG2E;
+    }
+    for (int64_t k = 0; k < n_chunks; ++k) { /* pass 1: the state entering each chunk */
+        for (int j = 0; j < V; ++j) s->starts[k * V + j] = x[j];
+        const int64_t end = (k + 1) * BWD_CHUNK < L ? (k + 1) * BWD_CHUNK : L;
+        for (int64_t t = k * BWD_CHUNK; t < end; ++t) {
+            const float dt_t = dt[t], du_t = dt_t * u[t];
+            for (int j = 0; j < V; ++j) x[j] = vexp2(a_row[j] * dt_t) * x[j] + load(B + t * N + j * VW) * du_t;
+        }
+    }
+
+    const float D = o->D ? o->D[o->c] : 0.0f;
+    float dD_acc = 0.0f, dbias_acc = 0.0f;
+    for (int64_t k = n_chunks - 1; k >= 0; --k) { /* pass 2: chunks in reverse */
+        const int64_t t0 = k * BWD_CHUNK;
+        const int64_t len = (t0 + BWD_CHUNK < L ? t0 + BWD_CHUNK : L) - t0;
+        for (int j = 0; j < V; ++j) x[j] = s->starts[k * V + j];
+        for (int64_t i = 0; i < len; ++i) { /* this chunk's decays a_t and states x_t */
+            const float dt_t = dt[t0 + i], du_t = dt_t * u[t0 + i];
+            for (int j = 0; j < V; ++j) {
+                const vf a = vexp2(a_row[j] * dt_t);
+                s->as[i * V + j] = a;
+                x[j] = a * x[j] + load(B + (t0 + i) * N + j * VW) * du_t;
+                s->xs[i * V + j] = x[j];
+            }
+        }
+        for (int64_t i = len - 1; i >= 0; --i) {
+            const int64_t t = t0 + i;
+            const float dt_t = dt[t], u_t = u[t], g_t = g[t];
+            const vf *xprev = i > 0 ? s->xs + (i - 1) * V : s->starts + k * V;
+            vf du_acc = splat(0.0f), ddt_acc = splat(0.0f);
+            for (int j = 0; j < V; ++j) {
+                const int64_t off = t * N + j * VW;
+                const vf Bv = load(B + off);
+                const vf ht = h[j] + load(C + off) * g_t; /* dLoss/dx_t, all paths */
+                store(dC + off, load(dC + off) + s->xs[i * V + j] * g_t);
+                store(dB + off, load(dB + off) + ht * (dt_t * u_t));
+                du_acc += ht * Bv;
+                const vf ha = ht * s->as[i * V + j] * xprev[j]; /* through the decay exp(dt A) */
+                ddt_acc += ht * Bv * u_t + ha * A_row[j];
+                dA_acc[j] += ha * dt_t;
+                h[j] = ht * s->as[i * V + j];
+            }
+            du[t] = hsum(du_acc) * dt_t + g_t * D;
+            ddelta[t] = hsum(ddt_acc) * s->slope[t];
+            dD_acc += g_t * u_t;
+            dbias_acc += ddelta[t];
+        }
+    }
+    for (int j = 0; j < V; ++j) store(dA + j * VW, load(dA + j * VW) + dA_acc[j]);
+    if (dD) dD[o->c] += dD_acc;
+    if (dbias) dbias[o->c] += dbias_acc;
+}
+
+/* Gradients of drivemamba_scan_fwd's output. dA [d, N], dD [d], dbias [d] are zeroed by the
+ * caller (dD, dbias NULL when D, bias are); dz is NULL when z is; ypre is the forward's
+ * (read when z is given). dB_parts, dC_parts: [n_threads, batch, L, N], zeroed by the caller and
+ * summed over threads by the caller. Threads split the channels and loop over the batch, so
+ * each channel's entries of dA, dD and dbias have one writer. */
+int drivemamba_scan_bwd(const float *u, const float *delta, const float *A, const float *B, const float *C,
+                        const float *D, const float *z, const float *bias, int softplus, const float *ypre,
+                        const float *g_out, float *du, float *ddelta, float *dA, float *dB_parts,
+                        float *dC_parts, float *dD, float *dz, float *dbias, int64_t batch, int64_t d,
+                        int64_t L, int64_t N, int n_threads) {
+    if (N > MAX_STATE || N % VW != 0) return 1;
+    const int64_t n_chunks = (L + BWD_CHUNK - 1) / BWD_CHUNK;
+    const int V = (int)(N / VW);
+    const size_t Lsz = (size_t)(L > 0 ? L : 1);
+    int failed = 0;
+#pragma omp parallel num_threads(n_threads)
+    {
+        const unsigned int csr = enter_ftz();
+        const int tid = omp_get_thread_num();
+        scratch s = {
+            malloc(sizeof(float) * Lsz), malloc(sizeof(float) * Lsz), malloc(sizeof(float) * Lsz),
+            /* aligned: these buffers are read and written as whole vectors */
+            aligned_alloc(sizeof(vf), sizeof(vf) * (size_t)((n_chunks > 0 ? n_chunks : 1) * V)),
+            aligned_alloc(sizeof(vf), sizeof(vf) * (size_t)(BWD_CHUNK * V)),
+            aligned_alloc(sizeof(vf), sizeof(vf) * (size_t)(BWD_CHUNK * V)),
+        };
+        const int ok = s.dt && s.slope && s.g && s.starts && s.xs && s.as;
+        if (!ok) {
+#pragma omp atomic write
+            failed = 1;
+        }
+        float *dB_t = dB_parts + (int64_t)tid * batch * L * N;
+        float *dC_t = dC_parts + (int64_t)tid * batch * L * N;
+#pragma omp for schedule(static)
+        for (int64_t c = 0; c < d; ++c) {
+            if (!ok) continue;
+            for (int64_t b = 0; b < batch; ++b) {
+                const int64_t o = (b * d + c) * L, bo = b * L * N;
+                const options opt = {bias, D, z ? z + o : NULL, softplus, c};
+                const float *yp = ypre ? ypre + o : NULL;
+                float *dzo = dz ? dz + o : NULL;
+                if (V == 2)
+                    channel_bwd(u + o, delta + o, A + c * N, B + bo, C + bo, &opt, yp, g_out + o, du + o,
+                                ddelta + o, dzo, dA + c * N, dD, dbias, dB_t + bo, dC_t + bo, &s, L, 2);
+                else
+                    channel_bwd(u + o, delta + o, A + c * N, B + bo, C + bo, &opt, yp, g_out + o, du + o,
+                                ddelta + o, dzo, dA + c * N, dD, dbias, dB_t + bo, dC_t + bo, &s, L, V);
+            }
+        }
+        free(s.dt);
+        free(s.slope);
+        free(s.g);
+        free(s.starts);
+        free(s.xs);
+        free(s.as);
+        leave_ftz(csr);
+    }
+    return failed ? 2 : 0;
+}

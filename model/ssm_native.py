@@ -1,0 +1,197 @@
+"""The ``native`` selective-scan backend: a fused C kernel for the CPU, built on first use.
+
+``csrc/selective_scan.c`` holds a forward and a backward kernel for the core recurrence. The
+first call compiles it with the system's C compiler (``$DRIVEMAMBA_CC``, else ``$CC``, else
+``cc``) into a cache folder (``$DRIVEMAMBA_CACHE_DIR``, else ``~/.cache/drivemamba``), keyed by
+the source, the flags and the processor, and loads it with ctypes (which releases the GIL while
+the kernel runs). Without a compiler the backend is unavailable, ``auto`` falls back to
+``chunked``, and one warning says why.
+
+Everything of the scan runs in C, the bias, the softplus, D and the silu(z) gate included (in
+torch these elementwise passes cost as much as the recurrence itself); python only transposes
+B and C to [batch, L, N] and pads N to a multiple of 8. ``_NativeScan`` is the autograd
+Function; its backward is the C backward kernel.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+SOURCE = Path(__file__).with_name("csrc") / "selective_scan.c"
+FLAGS = ["-O3", "-march=native", "-fopenmp", "-shared", "-fPIC", "-std=gnu11"]  # gnu11: FMA contraction
+MAX_STATE = 256
+VECTOR_WIDTH = 8  # the kernel's state length must be a multiple of this
+
+_warned = False
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("DRIVEMAMBA_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "drivemamba"
+    )
+    return Path(root) / "native"
+
+
+def _compiler() -> str | None:
+    name = os.environ.get("DRIVEMAMBA_CC") or os.environ.get("CC") or "cc"
+    return shutil.which(name)
+
+
+def _cpu_signature() -> str:
+    """What -march=native depends on: the processor's model and flags."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        keep = [line for line in lines if line.startswith(("model name", "flags"))][:2]
+        return "\n".join(keep)
+    except OSError:
+        return platform.processor()
+
+
+def _build() -> Path:
+    """Compile the kernel into the cache (once per source, flags and processor); its path."""
+    compiler = _compiler()
+    if compiler is None:
+        raise RuntimeError("no C compiler found (set DRIVEMAMBA_CC or CC, or install gcc)")
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(source + " ".join(FLAGS).encode() + _cpu_signature().encode()).hexdigest()[:16]
+    target = _cache_dir() / f"selective_scan-{key}.so"
+    if target.exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # Compile to a private name, then rename: concurrent first uses never load a partial file.
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+        partial = Path(tmp) / target.name
+        result = subprocess.run(
+            [compiler, *FLAGS, str(SOURCE), "-o", str(partial), "-lm"], capture_output=True, text=True
+        )
+        if result.returncode != 0:
+            raise RuntimeError(f"compiling {SOURCE.name} failed:\n{result.stderr.strip()}")
+        os.replace(partial, target)
+    return target
+
+
+@functools.cache
+def _library() -> ctypes.CDLL | str:
+    """The loaded kernel library, or the reason it could not be had."""
+    try:
+        lib = ctypes.CDLL(str(_build()))
+    except (RuntimeError, OSError) as error:
+        return str(error)
+    p, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
+    lib.drivemamba_scan_fwd.argtypes = [p] * 8 + [i32] + [p] * 2 + [i64] * 4 + [i32]
+    lib.drivemamba_scan_fwd.restype = i32
+    lib.drivemamba_scan_bwd.argtypes = [p] * 8 + [i32] + [p] * 10 + [i64] * 4 + [i32]
+    lib.drivemamba_scan_bwd.restype = i32
+    return lib
+
+
+def is_available(warn: bool = False) -> bool:
+    """Whether the kernel compiled and loaded; with ``warn``, say once why not."""
+    global _warned
+    lib = _library()
+    if isinstance(lib, str):
+        if warn and not _warned:
+            warnings.warn(f"native selective scan unavailable, falling back to 'chunked': {lib}", stacklevel=3)
+            _warned = True
+        return False
+    return True
+
+
+def _lib() -> ctypes.CDLL:
+    lib = _library()
+    if isinstance(lib, str):
+        raise RuntimeError(f"native selective scan unavailable: {lib}")
+    return lib
+
+
+def _ptr(t: Tensor) -> int:
+    return t.data_ptr()
+
+
+def _opt(t: Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+class _NativeScan(torch.autograd.Function):
+    """The whole scan on the C kernels. Inputs are float32 contiguous CPU tensors, B and C in the
+    kernel's [batch, L, N] layout with N a multiple of 8; D, z, delta_bias may be None."""
+
+    @staticmethod
+    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus: bool):
+        batch, d, length = u.shape
+        out = torch.empty_like(u)
+        keep_ypre = z is not None and any(ctx.needs_input_grad)
+        ypre = torch.empty_like(u) if keep_ypre else None  # y before the gate, for dz
+        status = _lib().drivemamba_scan_fwd(
+            _ptr(u), _ptr(delta), _ptr(A), _ptr(B), _ptr(C), _opt(D), _opt(z), _opt(delta_bias),
+            int(delta_softplus), _ptr(out), _opt(ypre), batch, d, length, A.shape[1], torch.get_num_threads(),
+        )  # fmt: skip
+        if status != 0:
+            raise RuntimeError(f"native selective scan forward failed (status {status})")
+        ctx.save_for_backward(u, delta, A, B, C, D, z, delta_bias, ypre)
+        ctx.delta_softplus = delta_softplus
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        u, delta, A, B, C, D, z, delta_bias, ypre = ctx.saved_tensors
+        batch, d, length = u.shape
+        n = A.shape[1]
+        threads = torch.get_num_threads()
+        g = grad_out.float().contiguous()
+        du, ddelta = torch.empty_like(u), torch.empty_like(delta)
+        dA = torch.zeros_like(A)
+        dD = None if D is None else torch.zeros_like(D)
+        dz = None if z is None else torch.empty_like(z)
+        dbias = None if delta_bias is None else torch.zeros_like(delta_bias)
+        parts = torch.zeros(2, threads, batch, length, n)  # per-thread dB and dC
+        status = _lib().drivemamba_scan_bwd(
+            _ptr(u), _ptr(delta), _ptr(A), _ptr(B), _ptr(C), _opt(D), _opt(z), _opt(delta_bias),
+            int(ctx.delta_softplus), _opt(ypre), _ptr(g), _ptr(du), _ptr(ddelta), _ptr(dA),
+            _ptr(parts[0]), _ptr(parts[1]), _opt(dD), _opt(dz), _opt(dbias), batch, d, length, n, threads,
+        )  # fmt: skip
+        if status != 0:
+            raise RuntimeError(f"native selective scan backward failed (status {status})")
+        dB, dC = parts.sum(dim=1).unbind(0)
+        return du, ddelta, dA, dB, dC, dD, dz, dbias, None
+
+
+def selective_scan_native(
+    u: Tensor,
+    delta: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Tensor | None = None,
+    z: Tensor | None = None,
+    delta_bias: Tensor | None = None,
+    delta_softplus: bool = False,
+) -> Tensor:
+    """``selective_scan`` on the C kernels (CPU tensors; computed in float32)."""
+    if u.device.type != "cpu":
+        raise RuntimeError("the native selective scan runs on CPU tensors only")
+    if A.shape[1] > MAX_STATE:
+        raise ValueError(f"the native selective scan supports N <= {MAX_STATE}, got {A.shape[1]}")
+
+    def f32(t: Tensor | None) -> Tensor | None:
+        return None if t is None else t.float().contiguous()
+
+    A, B, C = A.float(), B.float().transpose(1, 2), C.float().transpose(1, 2)  # B, C: [batch, L, N]
+    pad = -A.shape[1] % VECTOR_WIDTH
+    if pad:  # a padded state starts at 0, never decays (A = 0), never receives or gives (B = C = 0)
+        A, B, C = F.pad(A, (0, pad)), F.pad(B, (0, pad)), F.pad(C, (0, pad))
+    out = _NativeScan.apply(f32(u), f32(delta), f32(A), f32(B), f32(C), f32(D), f32(z), f32(delta_bias), delta_softplus)
+    return out.to(u.dtype)
