@@ -1,0 +1,650 @@
+"""The synthetic driving world: highway-env scenes, an expert ego, scripted events, and logs.
+
+This module owns everything that happens in the world before a camera looks at it:
+
+- Scenes: a highway-env environment (highway, merge, roundabout, intersection, exit,
+  two-way, u-turn) with its traffic density, speeds and layout drawn from the scene's seed.
+  Only the environment's ``reset`` is used; the world is then stepped with ``road.act()`` and
+  ``road.step(dt)`` directly, so the ego is driven by our expert and the library's reward
+  functions (which fail for continuous actions in merge and roundabout) never run.
+- Frames: highway-env's screen axes (y down, heading clockwise on screen) become the
+  right-handed, z-up world frame of DESIGN.md: X = x, Y = -y, yaw = -heading.
+- Objects: every vehicle gets a class (car, truck, bus) and a size drawn around the nuScenes
+  mean sizes; static traffic cones and barriers appear as highway-env obstacles, so that
+  traffic collides with them and IDM stops for them.
+- The expert ego: IDM (following) and MOBIL (lane changes) with gaps measured bumper to
+  bumper, following the scenario's route through roundabouts and intersections; its future
+  trajectory and the driving command (VAD's rule) come from its simulated future.
+- Events, scripted so that the ego's own state cannot tell what comes: a lead vehicle braking
+  hard, a stopped vehicle in the ego's lane, cones or a barrier closing the ego's lane, a
+  cut-in from the next lane, and crossing traffic (the intersection scenes).
+- The log: per keyframe (2 Hz) the ego state (pose, CAN bus) and every object's box, plus
+  the scene's road geometry (lane surfaces) and map lines (divider, boundary) in world
+  coordinates.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+SIM_DT = 0.1  # seconds per simulation step
+KEYFRAME_DT = 0.5  # seconds between keyframes (2 Hz, nuScenes)
+STEPS_PER_KEYFRAME = round(KEYFRAME_DT / SIM_DT)
+FUTURE_KEYFRAMES = 12  # agents' futures: 12 x 0.5 s; the ego's: the first 6
+EGO_FUTURE_STEPS = 6
+
+SCENARIOS: dict[str, str] = {
+    "highway": "highway-v0",
+    "merge": "merge-v0",
+    "roundabout": "roundabout-v0",
+    "intersection": "intersection-v0",
+    "exit": "exit-v0",
+    "two_way": "two-way-v0",
+    "u_turn": "u-turn-v0",
+}
+
+EVENTS: tuple[str, ...] = ("none", "lead_brake", "stopped_vehicle", "obstacle", "cut_in", "crossing_traffic")
+
+# The scripted events that each scenario's layout admits (crossing traffic comes with the
+# intersection itself), and the cruise speed range of its expert ego in m/s.
+SCENARIO_EVENTS: dict[str, tuple[str, ...]] = {
+    "highway": ("none", "lead_brake", "stopped_vehicle", "obstacle", "cut_in"),
+    "exit": ("none", "lead_brake", "stopped_vehicle", "obstacle", "cut_in"),
+    "merge": ("none", "lead_brake", "stopped_vehicle", "obstacle"),
+    "two_way": ("none", "lead_brake", "stopped_vehicle", "obstacle"),
+    "roundabout": ("none", "lead_brake"),
+    "u_turn": ("none", "lead_brake"),
+    "intersection": ("crossing_traffic", "lead_brake"),
+}
+_EGO_SPEED: dict[str, tuple[float, float]] = {
+    "highway": (22.0, 30.0),
+    "exit": (20.0, 27.0),
+    "merge": (20.0, 27.0),
+    "two_way": (18.0, 24.0),
+    "roundabout": (8.0, 11.0),
+    "u_turn": (10.0, 14.0),
+    "intersection": (7.0, 9.0),
+}
+
+# CAN bus vector order, as the model reads it (DESIGN.md section 4).
+CAN_BUS_FIELDS: tuple[str, ...] = ("speed", "accel_x", "accel_y", "yaw_rate", "steering")
+
+
+@dataclass(frozen=True)
+class ObjectClass:
+    """An object class: its nuScenes category and mean size (width, length, height)."""
+
+    name: str
+    category: str
+    attribute_moving: str | None
+    attribute_stopped: str | None
+    mean_wlh: tuple[float, float, float]
+    spread: float  # relative standard deviation of the size
+
+
+OBJECT_CLASSES: dict[str, ObjectClass] = {
+    c.name: c
+    for c in (
+        ObjectClass("car", "vehicle.car", "vehicle.moving", "vehicle.stopped", (1.95, 4.6, 1.7), 0.06),
+        ObjectClass("truck", "vehicle.truck", "vehicle.moving", "vehicle.stopped", (2.5, 8.0, 3.1), 0.10),
+        ObjectClass("bus", "vehicle.bus.rigid", "vehicle.moving", "vehicle.stopped", (2.6, 11.5, 3.3), 0.05),
+        ObjectClass(
+            "pedestrian",
+            "human.pedestrian.adult",
+            "pedestrian.moving",
+            "pedestrian.standing",
+            (0.65, 0.7, 1.75),
+            0.06,
+        ),
+        ObjectClass("traffic_cone", "movable_object.trafficcone", None, None, (0.42, 0.42, 0.8), 0.05),
+        ObjectClass("barrier", "movable_object.barrier", None, None, (2.5, 0.5, 1.0), 0.05),
+    )
+}
+EGO_SIZE_WLH = (1.9, 4.8, 1.6)
+
+
+# --- highway-env <-> world frame ---------------------------------------------------------------
+
+
+def to_world_xy(points: np.ndarray) -> np.ndarray:
+    """highway-env (x, y-down) points [..., 2] to the z-up world frame (X, Y) = (x, -y)."""
+    points = np.asarray(points, dtype=np.float64)
+    return np.stack([points[..., 0], -points[..., 1]], axis=-1)
+
+
+def to_world_yaw(heading: float) -> float:
+    """highway-env heading (clockwise on screen) to a counter-clockwise yaw in (-pi, pi]."""
+    return math.atan2(-math.sin(heading), math.cos(heading))
+
+
+# --- the log ----------------------------------------------------------------------------------
+
+
+@dataclass
+class Agent:
+    """One object at one keyframe, in the world frame."""
+
+    track_id: int
+    cls: str
+    center: np.ndarray  # (X, Y, Z) of the box centre
+    size: np.ndarray  # (width, length, height)
+    yaw: float
+    velocity: np.ndarray  # (vX, vY)
+    moving: bool
+
+
+@dataclass
+class EgoState:
+    """The ego at one keyframe: pose in the world frame and its CAN bus (CAN_BUS_FIELDS order)."""
+
+    position: np.ndarray  # (X, Y), on the ground under the footprint's centre
+    yaw: float
+    can_bus: np.ndarray
+
+
+@dataclass
+class Keyframe:
+    time: float
+    ego: EgoState
+    agents: list[Agent]
+
+
+@dataclass
+class MapLine:
+    """A map polyline in the world frame: kind is divider or boundary; style is how it is
+    painted (dashed, solid)."""
+
+    kind: str
+    style: str
+    points: np.ndarray  # [N, 2]
+
+
+@dataclass
+class SceneLog:
+    """A simulated scene: keyframes (the logged ones and FUTURE_KEYFRAMES more) and geometry."""
+
+    name: str
+    scenario: str
+    seed: int
+    event: str
+    event_triggered: bool
+    event_time: float | None
+    keyframes: list[Keyframe]
+    num_logged: int
+    lane_surfaces: list[np.ndarray]  # closed polygons [N, 2], one per lane piece
+    map_lines: list[MapLine]
+    attempts: int = 1
+    info: dict = field(default_factory=dict)
+
+
+# --- vehicles with sizes, scripts and the expert ----------------------------------------------
+
+
+def _vehicle_classes():
+    """The highway-env vehicle subclasses, built on first use so that importing this module
+    does not import highway-env (and gymnasium) for commands that do not simulate."""
+    from highway_env import utils
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.kinematics import Vehicle
+
+    class TrafficVehicle(IDMVehicle):
+        """IDM/MOBIL traffic with its own size and class, bumper-to-bumper gaps, no reversing,
+        and two script hooks: a hard-braking window and a forced lane (a cut-in)."""
+
+        # The library's IDM defaults, pinned: intersection-v0 overwrites IDMVehicle's class
+        # attributes when it resets, which would leak into every later scene of the process.
+        DISTANCE_WANTED = 5.0 + Vehicle.LENGTH
+        COMFORT_ACC_MAX = 3.0
+        COMFORT_ACC_MIN = -5.0
+        TIME_WANTED = 1.5
+
+        dm_class = "car"
+        dm_height = 1.7
+        dm_id = -1
+        brake_window: tuple[float, float] | None = None
+        brake_decel = 7.0
+        clock: list[float] | None = None  # shared [time] of the world
+
+        def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+            acc = super().acceleration(ego_vehicle, None, rear_vehicle)
+            if front_vehicle is not None and isinstance(ego_vehicle, Vehicle):
+                # The library's gap is centre to centre, tuned for 5 m cars: keep that for
+                # cars and add what longer vehicles take up.
+                gap = ego_vehicle.lane_distance_to(front_vehicle)
+                gap -= (ego_vehicle.LENGTH + front_vehicle.LENGTH) / 2 - Vehicle.LENGTH
+                acc -= self.COMFORT_ACC_MAX * (self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(gap)) ** 2
+            return acc
+
+        def act(self, action=None) -> None:
+            super().act(action)
+            if self.crashed:
+                return
+            now = self.clock[0] if self.clock else 0.0
+            if self.brake_window and self.brake_window[0] <= now < self.brake_window[1]:
+                self.action["acceleration"] = -self.brake_decel
+            # IDM would reverse a vehicle stopped too close to an obstacle: stop at zero instead.
+            self.action["acceleration"] = max(self.action["acceleration"], -self.speed / SIM_DT)
+
+    class StoppedVehicle(TrafficVehicle):
+        """A vehicle standing still in its lane (broken down, parked)."""
+
+        def act(self, action=None) -> None:
+            self.action = {"steering": 0.0, "acceleration": -self.speed / SIM_DT}
+
+    class ExpertEgo(TrafficVehicle):
+        """The expert ego: a cautious IDM/MOBIL driver that follows the scenario's route."""
+
+        TIME_WANTED = 1.6
+        COMFORT_ACC_MIN = -6.0
+        POLITENESS = 0.3
+        LANE_CHANGE_DELAY = 1.5
+
+    return TrafficVehicle, StoppedVehicle, ExpertEgo
+
+
+def _set_size(obj, cls: str, rng: np.random.Generator) -> None:
+    """Give a highway-env object (vehicle or obstacle) a class and a size drawn for it."""
+    spec = OBJECT_CLASSES[cls]
+    w, length, h = (m * (1.0 + spec.spread * float(np.clip(rng.standard_normal(), -2, 2))) for m in spec.mean_wlh)
+    obj.dm_class = cls
+    obj.LENGTH, obj.WIDTH, obj.dm_height = length, w, h
+    obj.diagonal = math.hypot(length, w)
+
+
+# --- scenes ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """What to simulate: the scenario, the seed of everything random, and how long."""
+
+    name: str
+    scenario: str
+    seed: int
+    num_keyframes: int = 20
+    event: str | None = None  # None: drawn from the seed among the scenario's events
+
+
+def _env_config(scenario: str, rng: np.random.Generator) -> dict:
+    config: dict = {"simulation_frequency": round(1 / SIM_DT), "policy_frequency": 2, "duration": 1000}
+    if scenario == "highway":
+        config |= {
+            "lanes_count": int(rng.integers(2, 5)),
+            "vehicles_count": int(rng.integers(12, 30)),
+            "vehicles_density": float(rng.uniform(0.8, 1.6)),
+        }
+    elif scenario == "exit":
+        config |= {
+            "vehicles_count": int(rng.integers(10, 22)),
+            "vehicles_density": float(rng.uniform(0.8, 1.5)),
+        }
+    elif scenario == "intersection":
+        config |= {"initial_vehicle_count": int(rng.integers(6, 13)), "spawn_probability": 0.0}
+    return config
+
+
+def make_env(scenario: str, seed: int, rng: np.random.Generator):
+    """A highway-env environment of ``scenario``, reset under ``seed``."""
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the environments)
+
+    with warnings.catch_warnings():  # v0 ids are "out of date" to gymnasium; their layouts are the ones we use
+        warnings.simplefilter("ignore")
+        env = gym.make(SCENARIOS[scenario], config=_env_config(scenario, rng))
+    env.reset(seed=seed)
+    return env
+
+
+def simulate_scene(spec: SceneSpec, max_attempts: int = 6) -> SceneLog:
+    """Simulate a scene; a scene whose expert ego crashes is simulated again under the next
+    attempt's seed (the attempt count is logged)."""
+    for attempt in range(max_attempts):
+        log = _simulate_once(spec, attempt)
+        if not log.info["ego_crashed"]:
+            log.attempts = attempt + 1
+            return log
+    log.attempts = max_attempts
+    return log
+
+
+def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
+    TrafficVehicle, StoppedVehicle, ExpertEgo = _vehicle_classes()
+    from highway_env.vehicle.objects import Obstacle
+
+    rng = np.random.default_rng([spec.seed, attempt, 7])
+    env = make_env(spec.scenario, int(rng.integers(2**31)), rng)
+    base = env.unwrapped
+    road = base.road
+    clock = [0.0]
+    next_id = iter(range(1, 1_000_000))
+
+    # Traffic: every vehicle becomes a TrafficVehicle with a class and a size.
+    class_probs = (0.75, 0.15, 0.10) if spec.scenario in ("highway", "exit", "merge", "two_way") else (0.86, 0.1, 0.04)
+    new_vehicles = []
+    ego = None
+    for v in road.vehicles:
+        if v is base.vehicle:
+            ego = ExpertEgo.create_from(v)
+            ego.target_speed = float(rng.uniform(*_EGO_SPEED[spec.scenario]))
+            ego.LENGTH, ego.WIDTH, ego.dm_height = EGO_SIZE_WLH[1], EGO_SIZE_WLH[0], EGO_SIZE_WLH[2]
+            ego.diagonal = math.hypot(ego.LENGTH, ego.WIDTH)
+            ego.dm_class = "ego"
+            # two-way's left lane is the oncoming traffic's lane: the expert does not overtake there.
+            ego.enable_lane_change = spec.scenario != "two_way"
+            nv = ego
+        else:
+            nv = TrafficVehicle.create_from(v)
+            nv.randomize_behavior()
+            _set_size(nv, str(rng.choice(["car", "truck", "bus"], p=class_probs)), rng)
+        nv.clock = clock
+        nv.dm_id = next(next_id)
+        new_vehicles.append(nv)
+    road.vehicles = new_vehicles
+    base.vehicle = ego
+
+    def adopt_new_traffic() -> None:
+        """Turn vehicles that the environment spawned into sized TrafficVehicles."""
+        for k, v in enumerate(road.vehicles):
+            if not isinstance(v, TrafficVehicle):
+                nv = TrafficVehicle.create_from(v)
+                nv.randomize_behavior()
+                _set_size(nv, str(rng.choice(["car", "truck", "bus"], p=class_probs)), rng)
+                nv.clock, nv.dm_id = clock, next(next_id)
+                road.vehicles[k] = nv
+
+    def spawn_crossing_traffic(count: int, near: tuple[float, float]) -> None:
+        """intersection-v0 spawns traffic from its own step(), which we do not call: call its
+        spawner (a private method of the environment) the same way."""
+        for _ in range(count):
+            base._spawn_vehicle(longitudinal=float(rng.uniform(*near)), spawn_probability=0.7)
+        adopt_new_traffic()
+
+    if spec.scenario == "intersection":
+        spawn_crossing_traffic(4, (40.0, 80.0))
+    _undo_overlaps(road, rng)
+    for obj in road.objects:  # e.g. the block at the end of merge's on-ramp
+        _set_size(obj, "barrier", rng)
+        obj.LENGTH, obj.WIDTH = max(obj.LENGTH, 1.0), obj.WIDTH
+        obj.dm_id = next(next_id)
+
+    event = spec.event or str(rng.choice(SCENARIO_EVENTS[spec.scenario]))
+    total_keyframes = spec.num_keyframes + FUTURE_KEYFRAMES
+    # Events happen within the logged part, early enough that their effect is logged too.
+    event_time = float(rng.uniform(1.0, max(1.5, (spec.num_keyframes - 4) * KEYFRAME_DT)))
+    state = {"triggered": False}
+
+    def trigger_event() -> None:
+        lane = ego.lane
+        s_ego = lane.local_coordinates(ego.position)[0]
+        if event == "lead_brake":
+            front, _ = road.neighbour_vehicles(ego, ego.lane_index)
+            delay = 0.0
+            if not (isinstance(front, TrafficVehicle) and 0 < ego.lane_distance_to(front) < 60):
+                # No lead close enough: one merges in ahead, settles for a moment, then brakes.
+                ahead = _lane_ahead(road, ego, ego.speed * 1.8 + 10.0)
+                if ahead is None:
+                    return
+                lane_ahead, s_ahead = ahead
+                _clear_lane_stretch(road, ego, lane_ahead, s_ahead - 15, s_ahead + 15)
+                front = TrafficVehicle(
+                    road,
+                    lane_ahead.position(s_ahead, 0.0),
+                    lane_ahead.heading_at(s_ahead),
+                    ego.speed,
+                    target_speed=ego.speed,
+                )
+                _set_size(front, str(rng.choice(["car", "truck", "bus"], p=class_probs)), rng)
+                front.clock, front.dm_id = clock, next(next_id)
+                road.vehicles.append(front)
+                delay = 1.5
+            start = clock[0] + delay
+            front.brake_window = (start, start + float(rng.uniform(1.5, 3.0)))
+            front.brake_decel = float(rng.uniform(5.0, 8.0))
+            state["triggered"] = True
+        elif event in ("stopped_vehicle", "obstacle"):
+            ahead = _lane_ahead(road, ego, ego.speed * float(rng.uniform(2.8, 4.0)) + 15.0)
+            if ahead is None:
+                return
+            lane, s_at = ahead
+            _clear_lane_stretch(road, ego, lane, s_at - 30, s_at + 15)
+            if event == "stopped_vehicle":
+                v = StoppedVehicle(road, lane.position(s_at, 0.0), lane.heading_at(s_at), 0.0)
+                _set_size(v, str(rng.choice(["car", "truck", "bus"], p=(0.7, 0.2, 0.1))), rng)
+                v.target_speed, v.clock, v.dm_id = 0.0, clock, next(next_id)
+                road.vehicles.append(v)
+            else:
+                width = lane.width_at(s_at)
+                if rng.random() < 0.5:  # a barrier across the lane
+                    items = [("barrier", s_at, 0.0)]
+                else:  # a taper of cones closing the lane
+                    n = int(rng.integers(4, 7))
+                    items = [("traffic_cone", s_at + 2.5 * k, (0.5 - k / (n - 1)) * 0.7 * width) for k in range(n)]
+                for cls, s, lat in items:
+                    obstacle = Obstacle(road, lane.position(s, lat), lane.heading_at(s))
+                    _set_size(obstacle, cls, rng)
+                    obstacle.dm_id = next(next_id)
+                    road.objects.append(obstacle)
+            state["triggered"] = True
+        elif event == "cut_in":
+            side_lanes = road.network.side_lanes(ego.lane_index)
+            if not side_lanes:
+                return
+            side = side_lanes[int(rng.integers(len(side_lanes)))]
+            side_lane = road.network.get_lane(side)
+            s_cut = side_lane.local_coordinates(ego.position)[0] + float(rng.uniform(8.0, 16.0))
+            if s_cut + 20 > side_lane.length:
+                return
+            _clear_lane_stretch(road, ego, side_lane, s_cut - 12, s_cut + 12)
+            _clear_lane_stretch(road, ego, lane, s_ego + 4, s_ego + 25)
+            v = TrafficVehicle(
+                road,
+                side_lane.position(s_cut, 0.0),
+                side_lane.heading_at(s_cut),
+                ego.speed * float(rng.uniform(0.75, 0.95)),
+                target_lane_index=ego.lane_index,
+                target_speed=ego.speed * 0.9,
+                enable_lane_change=False,
+            )
+            _set_size(v, "car", rng)
+            v.clock, v.dm_id = clock, next(next_id)
+            road.vehicles.append(v)
+            state["triggered"] = True
+
+    keyframes: list[Keyframe] = []
+    previous_velocity = None
+    previous_yaw = None
+    for step in range(total_keyframes * STEPS_PER_KEYFRAME):
+        clock[0] = step * SIM_DT
+        if step % STEPS_PER_KEYFRAME == 0:
+            keyframes.append(_snapshot(road, ego, clock[0], previous_velocity, previous_yaw))
+            if step % (4 * STEPS_PER_KEYFRAME) == 0:
+                _drop_far_traffic(road, ego, radius=700.0)
+            if spec.scenario == "intersection" and step % (2 * STEPS_PER_KEYFRAME) == 0:
+                spawn_crossing_traffic(1, (0.0, 30.0))
+        if event not in ("none", "crossing_traffic") and not state["triggered"] and clock[0] >= event_time:
+            if clock[0] < event_time + 3.0:  # try for a while if the layout did not allow it yet
+                trigger_event()
+        previous_velocity = np.array(ego.velocity, dtype=np.float64)
+        previous_yaw = ego.heading
+        road.act()
+        road.step(SIM_DT)
+
+    if event == "crossing_traffic":
+        state["triggered"] = _saw_crossing_traffic(keyframes[: spec.num_keyframes])
+    env.close()
+    lane_surfaces, map_lines = extract_road_geometry(road, keyframes)
+    return SceneLog(
+        name=spec.name,
+        scenario=spec.scenario,
+        seed=spec.seed,
+        event=event,
+        event_triggered=bool(state["triggered"]),
+        event_time=event_time if event not in ("none", "crossing_traffic") else None,
+        keyframes=keyframes,
+        num_logged=spec.num_keyframes,
+        lane_surfaces=lane_surfaces,
+        map_lines=map_lines,
+        info={"ego_crashed": bool(ego.crashed)},
+    )
+
+
+def _snapshot(road, ego, time: float, previous_velocity, previous_yaw) -> Keyframe:
+    heading = ego.heading
+    velocity = np.array(ego.velocity, dtype=np.float64)
+    if previous_velocity is None:
+        accel_world = np.zeros(2)
+        yaw_rate = 0.0
+    else:
+        accel_world = (velocity - previous_velocity) / SIM_DT
+        yaw_rate = math.atan2(math.sin(heading - previous_yaw), math.cos(heading - previous_yaw)) / SIM_DT
+    # highway-env's frame to the ego's (x forward, y left): rotate by -heading, flip y.
+    c, s = math.cos(heading), math.sin(heading)
+    accel_x = c * accel_world[0] + s * accel_world[1]
+    accel_y = -(-s * accel_world[0] + c * accel_world[1])
+    steering = -float(ego.action.get("steering", 0.0)) if getattr(ego, "action", None) else 0.0
+    can_bus = np.array([ego.speed, accel_x, accel_y, -yaw_rate, steering], dtype=np.float64)
+    ego_state = EgoState(to_world_xy(ego.position), to_world_yaw(heading), can_bus)
+
+    agents = []
+    for obj in list(road.vehicles) + list(road.objects):
+        if obj is ego or not hasattr(obj, "dm_class"):
+            continue
+        speed = float(getattr(obj, "speed", 0.0))
+        velocity = to_world_xy(np.array(getattr(obj, "velocity", np.zeros(2)), dtype=np.float64))
+        cls = obj.dm_class
+        agents.append(
+            Agent(
+                track_id=obj.dm_id,
+                cls=cls,
+                center=np.array([*to_world_xy(obj.position), obj.dm_height / 2]),
+                size=np.array([obj.WIDTH, obj.LENGTH, obj.dm_height]),
+                yaw=to_world_yaw(obj.heading),
+                velocity=velocity,
+                moving=abs(speed) > 0.3,
+            )
+        )
+    return Keyframe(time=time, ego=ego_state, agents=agents)
+
+
+def _undo_overlaps(road, rng: np.random.Generator) -> None:
+    """Shrink back to a car any resized vehicle that now overlaps another one."""
+    vehicles = road.vehicles
+    for v in vehicles:
+        if v.dm_class == "car" or v.dm_class == "ego":
+            continue
+        for u in vehicles:
+            if u is v:
+                continue
+            gap = abs(v.lane_distance_to(u)) - (v.LENGTH + u.LENGTH) / 2
+            same_lane = abs(v.lane.local_coordinates(u.position)[1]) < 2.5
+            if same_lane and gap < 3.0:
+                _set_size(v, "car", rng)
+                break
+
+
+def _lane_ahead(road, ego, distance: float):
+    """The lane and longitudinal position ``distance`` metres ahead of the ego along its route,
+    or None where the road ends first."""
+    lane_index = ego.lane_index
+    lane = road.network.get_lane(lane_index)
+    s = lane.local_coordinates(ego.position)[0] + distance
+    for _ in range(6):
+        if s <= lane.length - 10.0:
+            return lane, s
+        s -= lane.length
+        end = lane.position(lane.length, 0.0)
+        next_index = road.network.next_lane(lane_index, route=ego.route, position=end, np_random=road.np_random)
+        if next_index == lane_index:
+            return None
+        lane_index, lane = next_index, road.network.get_lane(next_index)
+    return None
+
+
+def _clear_lane_stretch(road, ego, lane, s_start: float, s_end: float) -> None:
+    """Remove the traffic (never the ego) on ``lane`` between two longitudinal positions."""
+    keep = []
+    for v in road.vehicles:
+        s, lat = lane.local_coordinates(v.position)
+        if v is not ego and s_start <= s <= s_end and abs(lat) < lane.width_at(s) / 2 + 1.0:
+            continue
+        keep.append(v)
+    road.vehicles = keep
+
+
+def _drop_far_traffic(road, ego, radius: float) -> None:
+    road.vehicles = [v for v in road.vehicles if v is ego or np.linalg.norm(v.position - ego.position) < radius]
+
+
+def _saw_crossing_traffic(keyframes: list[Keyframe]) -> bool:
+    """Whether a moving vehicle crossed the ego's heading (by more than 45 degrees) within
+    30 m ahead at some keyframe."""
+    for frame in keyframes:
+        ego = frame.ego
+        c, s = math.cos(ego.yaw), math.sin(ego.yaw)
+        for agent in frame.agents:
+            dx, dy = agent.center[:2] - ego.position
+            x_ego, y_ego = c * dx + s * dy, -s * dx + c * dy
+            relative_yaw = abs(math.atan2(math.sin(agent.yaw - ego.yaw), math.cos(agent.yaw - ego.yaw)))
+            if agent.moving and 0 < x_ego < 30 and abs(y_ego) < 15 and 0.785 < relative_yaw < 2.356:
+                return True
+    return False
+
+
+# --- road geometry -----------------------------------------------------------------------------
+
+
+def _lane_samples(lane, s_range: tuple[float, float], step: float) -> np.ndarray:
+    start, end = max(0.0, s_range[0]), min(lane.length, s_range[1])
+    if end <= start:
+        return np.zeros((0,))
+    n = max(2, math.ceil((end - start) / step) + 1)
+    return np.linspace(start, end, n)
+
+
+def extract_road_geometry(road, keyframes: list[Keyframe], margin: float = 150.0):
+    """The lane surfaces (polygons) and the map lines of the road near the ego's path, in the
+    world frame.
+
+    A lane side painted striped is a divider; a continuous one is a boundary unless another
+    lane lies just beyond it (then it is a divider too, e.g. a two-way road's centre line).
+    Lanes inside a junction (intersection nodes ``ir*``) keep their surface but no lines.
+    """
+    from highway_env.road.lane import LineType
+
+    path = np.array([k.ego.position for k in keyframes])
+    path_hw = np.stack([path[:, 0], -path[:, 1]], axis=-1)
+    lanes = [lane for to_dict in road.network.graph.values() for lane_list in to_dict.values() for lane in lane_list]
+    surfaces: list[np.ndarray] = []
+    lines: list[MapLine] = []
+    for from_node, to_dict in road.network.graph.items():
+        for _, lane_list in to_dict.items():
+            for lane in lane_list:
+                s_path = [lane.local_coordinates(p)[0] for p in path_hw]
+                s_range = (min(s_path) - margin, max(s_path) + margin)
+                s = _lane_samples(lane, s_range, step=1.0)
+                if len(s) < 2:
+                    continue
+                left = np.array([lane.position(si, -lane.width_at(si) / 2) for si in s])
+                right = np.array([lane.position(si, lane.width_at(si) / 2) for si in s])
+                if min(np.linalg.norm(left - p, axis=1).min() for p in path_hw) > margin:
+                    continue
+                surfaces.append(to_world_xy(np.concatenate([left, right[::-1]])))
+                if from_node.startswith("ir"):
+                    continue
+                for side, edge in ((0, left), (1, right)):
+                    line_type = lane.line_types[side]
+                    if line_type == LineType.NONE:
+                        continue
+                    if line_type == LineType.STRIPED:
+                        kind, style = "divider", "dashed"
+                    else:
+                        beyond = (side - 0.5) * (lane.width_at(s[len(s) // 2]) + 1.0)
+                        probe = lane.position(s[len(s) // 2], beyond)
+                        covered = any(other is not lane and other.on_lane(probe) for other in lanes)
+                        kind, style = ("divider" if covered else "boundary"), "solid"
+                    lines.append(MapLine(kind, style, to_world_xy(edge)))
+    return surfaces, lines

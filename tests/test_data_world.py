@@ -1,0 +1,153 @@
+"""The synthetic world: frames, classes and sizes, the expert ego, events, determinism."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from drivemamba.data.nuscenes_format import driving_command, world_to_ego_xy
+from drivemamba.data.world import (
+    KEYFRAME_DT,
+    OBJECT_CLASSES,
+    SceneSpec,
+    simulate_scene,
+    to_world_xy,
+    to_world_yaw,
+)
+
+
+@pytest.fixture(scope="module")
+def logs():
+    specs = {
+        "highway": SceneSpec("h", "highway", 3, 16, "none"),
+        "two_way": SceneSpec("t", "two_way", 3, 16, "none"),
+        "intersection": SceneSpec("i", "intersection", 5, 20, "crossing_traffic"),
+    }
+    return {key: simulate_scene(spec) for key, spec in specs.items()}
+
+
+def test_screen_axes_become_a_right_handed_z_up_frame():
+    # highway-env's y points down the screen and its heading turns clockwise on screen.
+    assert np.allclose(to_world_xy(np.array([3.0, 4.0])), [3.0, -4.0])
+    assert math.isclose(to_world_yaw(math.pi / 2), -math.pi / 2)  # screen-down = world -Y
+    assert math.isclose(to_world_yaw(0.3), -0.3)
+
+
+def test_motion_agrees_with_yaw_and_speed(logs):
+    for log in logs.values():
+        frames = log.keyframes
+        for a, b in itertools.pairwise(frames):
+            step = b.ego.position - a.ego.position
+            distance = np.linalg.norm(step)
+            if distance > 1.0:
+                mean_yaw = math.atan2(
+                    math.sin(a.ego.yaw) + math.sin(b.ego.yaw), math.cos(a.ego.yaw) + math.cos(b.ego.yaw)
+                )
+                assert step @ [math.cos(mean_yaw), math.sin(mean_yaw)] > 0.95 * distance
+            mean_speed = (a.ego.can_bus[0] + b.ego.can_bus[0]) / 2
+            assert distance == pytest.approx(mean_speed * KEYFRAME_DT, rel=0.1, abs=0.3)
+            for agent in a.agents:
+                speed = np.linalg.norm(agent.velocity)
+                if speed > 1.0:  # velocity points along the box's yaw
+                    assert agent.velocity @ [math.cos(agent.yaw), math.sin(agent.yaw)] > 0.95 * speed
+
+
+def test_traffic_drives_on_the_right(logs):
+    """Right-hand traffic: oncoming vehicles pass on the ego's left (positive y)."""
+    oncoming = 0
+    for frame in logs["two_way"].keyframes:
+        for agent in frame.agents:
+            relative = math.atan2(math.sin(agent.yaw - frame.ego.yaw), math.cos(agent.yaw - frame.ego.yaw))
+            x, y = world_to_ego_xy(agent.center[:2], frame.ego.position, frame.ego.yaw)
+            if abs(relative) > 2.8 and abs(x) < 60:
+                oncoming += 1
+                assert y > 1.0
+    assert oncoming > 0
+
+
+def test_objects_have_class_sizes(logs):
+    seen = set()
+    for log in logs.values():
+        for frame in log.keyframes:
+            for agent in frame.agents:
+                spec = OBJECT_CLASSES[agent.cls]
+                assert np.all(np.abs(agent.size / np.array(spec.mean_wlh) - 1) <= 2 * spec.spread + 1e-9)
+                assert agent.center[2] == pytest.approx(agent.size[2] / 2)
+                seen.add(agent.cls)
+    assert {"car", "truck", "bus"} <= seen
+
+
+@pytest.mark.parametrize("event", ["lead_brake", "stopped_vehicle", "obstacle", "cut_in"])
+def test_events_happen_and_the_expert_copes(event):
+    log = simulate_scene(SceneSpec("e", "highway", 11, 20, event))
+    assert log.event == event and log.event_triggered
+    assert not log.info["ego_crashed"]
+    times = np.array([k.time for k in log.keyframes])
+    after = times >= log.event_time
+    speeds = np.array([k.ego.can_bus[0] for k in log.keyframes])
+    if event == "lead_brake":
+        # A vehicle ahead in the ego's lane sheds > 4 m/s within a second of some keyframe.
+        braked = False
+        for i in range(len(log.keyframes) - 2):
+            a, b = log.keyframes[i], log.keyframes[i + 2]
+            later = {x.track_id: np.linalg.norm(x.velocity) for x in b.agents}
+            for x in a.agents:
+                ahead_x, ahead_y = world_to_ego_xy(x.center[:2], a.ego.position, a.ego.yaw)
+                if 0 < ahead_x < 80 and abs(ahead_y) < 2.5 and x.track_id in later:
+                    braked |= np.linalg.norm(x.velocity) - later[x.track_id] > 4.0
+        assert braked
+    if event in ("stopped_vehicle", "obstacle"):
+        # Something stands still ahead in the ego's way.
+        frame = log.keyframes[int(np.flatnonzero(after)[0]) + 1]
+        ahead = [world_to_ego_xy(a.center[:2], frame.ego.position, frame.ego.yaw) for a in frame.agents if not a.moving]
+        assert any(20 < x < 150 and abs(y) < 2.5 for x, y in ahead)
+    if event in ("stopped_vehicle", "obstacle", "cut_in", "lead_brake"):
+        # The expert reacts: it brakes, or it leaves its lane.
+        lateral = [
+            abs(world_to_ego_xy(k.ego.position, log.keyframes[0].ego.position, log.keyframes[0].ego.yaw)[1])
+            for k in log.keyframes
+        ]
+        assert speeds[after].min() < speeds[0] - 2.0 or max(lateral) > 2.0
+
+
+def test_simulation_is_deterministic():
+    a = simulate_scene(SceneSpec("d", "merge", 9, 6, "lead_brake"))
+    b = simulate_scene(SceneSpec("d", "merge", 9, 6, "lead_brake"))
+    for x, y in zip(a.keyframes, b.keyframes, strict=True):
+        assert np.array_equal(x.ego.position, y.ego.position) and np.array_equal(x.ego.can_bus, y.ego.can_bus)
+        assert [(g.track_id, *g.center) for g in x.agents] == [(g.track_id, *g.center) for g in y.agents]
+    c = simulate_scene(SceneSpec("d", "merge", 10, 6, "lead_brake"))
+    assert not all(
+        np.array_equal(x.ego.position, y.ego.position) for x, y in zip(a.keyframes, c.keyframes, strict=True)
+    )
+
+
+def test_command_follows_vads_rule(logs):
+    valid = np.ones(6, bool)
+    straight = np.stack([np.arange(1, 7) * 5.0, np.zeros(6)], axis=-1)
+    assert driving_command(straight, valid) == 2
+    assert driving_command(straight + np.array([0, 2.5]), valid) == 1  # left is +y
+    assert driving_command(straight - np.array([0, 2.5]), valid) == 0
+    assert driving_command(straight - np.array([0, 1.9]), valid) == 2
+    bent = straight.copy()
+    bent[5, 1] = -3.0
+    assert driving_command(bent, np.array([1, 1, 1, 1, 1, 0], bool)) == 2  # the last *valid* waypoint
+    # The intersection scene's ego turns left: its command says so while it turns.
+    log = logs["intersection"]
+    commands = []
+    for i in range(log.num_logged):
+        frame = log.keyframes[i]
+        future = np.array(
+            [world_to_ego_xy(log.keyframes[i + k].ego.position, frame.ego.position, frame.ego.yaw) for k in range(1, 7)]
+        )
+        commands.append(driving_command(future, valid))
+    total_turn = math.atan2(
+        math.sin(log.keyframes[-1].ego.yaw - log.keyframes[0].ego.yaw),
+        math.cos(log.keyframes[-1].ego.yaw - log.keyframes[0].ego.yaw),
+    )
+    expected = 1 if total_turn > 1.0 else 0 if total_turn < -1.0 else 2
+    assert expected in commands
+    if expected != 2:
+        assert (1 - expected) not in commands  # never the opposite turn
