@@ -93,12 +93,27 @@ def _dashes(line: MapLine, on: float = 3.0, off: float = 6.0) -> list[np.ndarray
     return pieces
 
 
+def _zebra_stripes(outline: np.ndarray, stripe: float = 0.5) -> list[tuple[np.ndarray, float]]:
+    """The white bars of a zebra crossing whose outline is (kerb-side short edge, long edge,
+    other short edge, long edge): bars run along the traffic, every 2 x ``stripe`` across."""
+    a, b, c = outline[0], outline[1], outline[3]  # a-b along the traffic, a-c across the road
+    across = np.linalg.norm(c - a)
+    bars = []
+    for t in np.arange(stripe, across - stripe / 2, 2 * stripe) / across:
+        start = a + (c - a) * t
+        bars.append((np.stack([start, start + (b - a)]), stripe))
+    return bars
+
+
 def _painted_lines(log: SceneLog) -> list[tuple[np.ndarray, float]]:
     """Every painted stroke of the scene as (polyline, width in metres), computed once."""
     cached = log.info.get("_painted")
     if cached is None:
         cached = []
         for line in log.map_lines:
+            if line.style == "zebra":
+                cached.extend(_zebra_stripes(line.points))
+                continue
             width = 0.15 if line.kind == "divider" else 0.25
             strokes = _dashes(line) if line.style == "dashed" else [line.points]
             cached.extend((stroke, width) for stroke in strokes)

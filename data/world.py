@@ -47,7 +47,15 @@ SCENARIOS: dict[str, str] = {
     "u_turn": "u-turn-v0",
 }
 
-EVENTS: tuple[str, ...] = ("none", "lead_brake", "stopped_vehicle", "obstacle", "cut_in", "crossing_traffic")
+EVENTS: tuple[str, ...] = (
+    "none",
+    "lead_brake",
+    "stopped_vehicle",
+    "obstacle",
+    "cut_in",
+    "crossing_traffic",
+    "pedestrian_crossing",
+)
 
 # The scripted events that each scenario's layout admits (crossing traffic comes with the
 # intersection itself), and the cruise speed range of its expert ego in m/s.
@@ -55,10 +63,10 @@ SCENARIO_EVENTS: dict[str, tuple[str, ...]] = {
     "highway": ("none", "lead_brake", "stopped_vehicle", "obstacle", "cut_in"),
     "exit": ("none", "lead_brake", "stopped_vehicle", "obstacle", "cut_in"),
     "merge": ("none", "lead_brake", "stopped_vehicle", "obstacle"),
-    "two_way": ("none", "lead_brake", "stopped_vehicle", "obstacle"),
-    "roundabout": ("none", "lead_brake"),
-    "u_turn": ("none", "lead_brake"),
-    "intersection": ("crossing_traffic", "lead_brake"),
+    "two_way": ("none", "lead_brake", "stopped_vehicle", "obstacle", "pedestrian_crossing"),
+    "roundabout": ("none", "lead_brake", "pedestrian_crossing"),
+    "u_turn": ("none", "lead_brake", "pedestrian_crossing"),
+    "intersection": ("crossing_traffic", "lead_brake", "pedestrian_crossing"),
 }
 _EGO_SPEED: dict[str, tuple[float, float]] = {
     "highway": (22.0, 30.0),
@@ -155,8 +163,8 @@ class Keyframe:
 
 @dataclass
 class MapLine:
-    """A map polyline in the world frame: kind is divider or boundary; style is how it is
-    painted (dashed, solid)."""
+    """A map element in the world frame: kind is divider, boundary or ped_crossing; style is
+    how it is painted (dashed, solid, zebra). A ped_crossing is its closed outline."""
 
     kind: str
     style: str
@@ -235,6 +243,12 @@ def _vehicle_classes():
         def act(self, action=None) -> None:
             self.action = {"steering": 0.0, "acceleration": -self.speed / SIM_DT}
 
+    class Pedestrian(TrafficVehicle):
+        """A pedestrian walking straight at constant speed (across the road, on a zebra)."""
+
+        def act(self, action=None) -> None:
+            self.action = {"steering": 0.0, "acceleration": 0.0}
+
     class ExpertEgo(TrafficVehicle):
         """The expert ego: a cautious IDM/MOBIL driver that follows the scenario's route."""
 
@@ -243,7 +257,7 @@ def _vehicle_classes():
         POLITENESS = 0.3
         LANE_CHANGE_DELAY = 1.5
 
-    return TrafficVehicle, StoppedVehicle, ExpertEgo
+    return TrafficVehicle, StoppedVehicle, Pedestrian, ExpertEgo
 
 
 def _set_size(obj, cls: str, rng: np.random.Generator) -> None:
@@ -312,7 +326,7 @@ def simulate_scene(spec: SceneSpec, max_attempts: int = 6) -> SceneLog:
 
 
 def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
-    TrafficVehicle, StoppedVehicle, ExpertEgo = _vehicle_classes()
+    TrafficVehicle, StoppedVehicle, Pedestrian, ExpertEgo = _vehicle_classes()
     from highway_env.vehicle.objects import Obstacle
 
     rng = np.random.default_rng([spec.seed, attempt, 7])
@@ -376,6 +390,8 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
     # Events happen within the logged part, early enough that their effect is logged too.
     event_time = float(rng.uniform(1.0, max(1.5, (spec.num_keyframes - 4) * KEYFRAME_DT)))
     state = {"triggered": False}
+    event_lines: list[MapLine] = []  # map elements that an event brings (a zebra crossing)
+    walkers: list = []
 
     def trigger_event() -> None:
         lane = ego.lane
@@ -429,6 +445,27 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
                     obstacle.dm_id = next(next_id)
                     road.objects.append(obstacle)
             state["triggered"] = True
+        elif event == "pedestrian_crossing":
+            # A zebra across the ego's lane and the one to its left, about 4 s ahead; a
+            # pedestrian steps off the right kerb as the ego approaches.
+            ahead = _lane_ahead(road, ego, max(ego.speed, 5.0) * float(rng.uniform(3.5, 4.5)) + 10.0)
+            if ahead is None:
+                return
+            lane, s_at = ahead
+            width = lane.width_at(s_at)
+            right, left = width / 2, -1.5 * width
+            corners = [lane.position(s_at + ds, lat) for ds, lat in ((-2, right), (2, right), (2, left), (-2, left))]
+            event_lines.append(MapLine("ped_crossing", "zebra", to_world_xy(np.array([*corners, corners[0]]))))
+            start = lane.position(s_at + float(rng.uniform(-1.0, 1.0)), right + 2.0)
+            walker = Pedestrian(road, start, lane.heading_at(s_at) - math.pi / 2, float(rng.uniform(1.2, 1.7)))
+            _set_size(walker, "pedestrian", rng)
+            walker.clock, walker.dm_id = clock, next(next_id)
+            # Traffic brakes for pedestrians in its lane (IDM sees every road user) but does not
+            # bump them aside; whether the ego touches one is checked below.
+            walker.collidable = False
+            walkers.append(walker)
+            road.vehicles.append(walker)
+            state["triggered"] = True
         elif event == "cut_in":
             side_lanes = road.network.side_lanes(ego.lane_index)
             if not side_lanes:
@@ -472,11 +509,14 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
         previous_yaw = ego.heading
         road.act()
         road.step(SIM_DT)
+        if any(_touching(ego, walker) for walker in walkers):
+            ego.crashed = True
 
     if event == "crossing_traffic":
         state["triggered"] = _saw_crossing_traffic(keyframes[: spec.num_keyframes])
     env.close()
     lane_surfaces, map_lines = extract_road_geometry(road, keyframes)
+    map_lines += event_lines
     return SceneLog(
         name=spec.name,
         scenario=spec.scenario,
@@ -528,6 +568,13 @@ def _snapshot(road, ego, time: float, previous_velocity, previous_yaw) -> Keyfra
             )
         )
     return Keyframe(time=time, ego=ego_state, agents=agents)
+
+
+def _touching(a, b) -> bool:
+    """Whether two road objects' footprints overlap."""
+    from highway_env import utils
+
+    return bool(utils.are_polygons_intersecting(a.polygon(), b.polygon(), np.zeros(2), np.zeros(2))[0])
 
 
 def _undo_overlaps(road, rng: np.random.Generator) -> None:

@@ -79,9 +79,18 @@ def test_objects_have_class_sizes(logs):
     assert {"car", "truck", "bus"} <= seen
 
 
-@pytest.mark.parametrize("event", ["lead_brake", "stopped_vehicle", "obstacle", "cut_in"])
-def test_events_happen_and_the_expert_copes(event):
-    log = simulate_scene(SceneSpec("e", "highway", 11, 20, event))
+@pytest.mark.parametrize(
+    "scenario,event",
+    [
+        ("highway", "lead_brake"),
+        ("highway", "stopped_vehicle"),
+        ("highway", "obstacle"),
+        ("highway", "cut_in"),
+        ("two_way", "pedestrian_crossing"),
+    ],
+)
+def test_events_happen_and_the_expert_copes(scenario, event):
+    log = simulate_scene(SceneSpec("e", scenario, 11, 20, event))
     assert log.event == event and log.event_triggered
     assert not log.info["ego_crashed"]
     times = np.array([k.time for k in log.keyframes])
@@ -103,13 +112,24 @@ def test_events_happen_and_the_expert_copes(event):
         frame = log.keyframes[int(np.flatnonzero(after)[0]) + 1]
         ahead = [world_to_ego_xy(a.center[:2], frame.ego.position, frame.ego.yaw) for a in frame.agents if not a.moving]
         assert any(20 < x < 150 and abs(y) < 2.5 for x, y in ahead)
-    if event in ("stopped_vehicle", "obstacle", "cut_in", "lead_brake"):
+    if event == "pedestrian_crossing":
+        # A zebra is painted and mapped, and a pedestrian crosses it from right to left ahead.
+        assert any(line.kind == "ped_crossing" for line in log.map_lines)
+        sides = [
+            world_to_ego_xy(a.center[:2], k.ego.position, k.ego.yaw)
+            for k in log.keyframes
+            for a in k.agents
+            if a.cls == "pedestrian"
+        ]
+        ahead = [(x, y) for x, y in sides if x > 3.0]
+        assert min(y for _, y in ahead) < -2.0 and max(y for _, y in ahead) > 2.0
+    if event in ("stopped_vehicle", "obstacle", "cut_in", "lead_brake", "pedestrian_crossing"):
         # The expert reacts: it brakes, or it leaves its lane.
         lateral = [
             abs(world_to_ego_xy(k.ego.position, log.keyframes[0].ego.position, log.keyframes[0].ego.yaw)[1])
             for k in log.keyframes
         ]
-        assert speeds[after].min() < speeds[0] - 2.0 or max(lateral) > 2.0
+        assert speeds[after].min() < speeds[after][0] - 2.0 or max(lateral) > 2.0
 
 
 def test_simulation_is_deterministic():
