@@ -79,7 +79,8 @@ _EGO_SPEED: dict[str, tuple[float, float]] = {
 }
 
 # CAN bus vector order, as the model reads it (DESIGN.md section 4).
-CAN_BUS_FIELDS: tuple[str, ...] = ("speed", "accel_x", "accel_y", "yaw_rate", "steering")
+# (drivemamba.model.config.CAN_BUS_FIELDS is the same tuple; a test keeps them equal.)
+CAN_BUS_FIELDS: tuple[str, ...] = ("speed", "velocity_x", "velocity_y", "accel_x", "accel_y", "yaw_rate", "steering")
 
 
 @dataclass(frozen=True)
@@ -546,7 +547,10 @@ def _snapshot(road, ego, time: float, previous_velocity, previous_yaw) -> Keyfra
     accel_x = c * accel_world[0] + s * accel_world[1]
     accel_y = -(-s * accel_world[0] + c * accel_world[1])
     steering = -float(ego.action.get("steering", 0.0)) if getattr(ego, "action", None) else 0.0
-    can_bus = np.array([ego.speed, accel_x, accel_y, -yaw_rate, steering], dtype=np.float64)
+    # The kinematic bicycle moves at the slip angle beta off its heading (highway-env's model).
+    beta = math.atan(0.5 * math.tan(steering))
+    velocity_x, velocity_y = ego.speed * math.cos(beta), ego.speed * math.sin(beta)
+    can_bus = np.array([ego.speed, velocity_x, velocity_y, accel_x, accel_y, -yaw_rate, steering], np.float64)
     ego_state = EgoState(to_world_xy(ego.position), to_world_yaw(heading), can_bus)
 
     agents = []

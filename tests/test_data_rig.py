@@ -11,7 +11,7 @@ from drivemamba.data.world import Agent, EgoState, Keyframe, MapLine, SceneLog
 
 def _scene(agents: list[Agent], ego_yaw: float = 0.3) -> tuple[SceneLog, Keyframe]:
     """A hand-made scene: a wide road along the ego's heading and the given objects."""
-    ego = EgoState(position=np.array([10.0, -5.0]), yaw=ego_yaw, can_bus=np.zeros(5))
+    ego = EgoState(position=np.array([10.0, -5.0]), yaw=ego_yaw, can_bus=np.zeros(7))
     frame = Keyframe(time=0.0, ego=ego, agents=agents)
     along = np.array([np.cos(ego_yaw), np.sin(ego_yaw)])
     left = np.array([-along[1], along[0]])
@@ -58,7 +58,7 @@ def test_rig_has_the_nuscenes_cameras_looking_where_their_names_say():
 
 
 def test_projected_boxes_fall_on_the_rendered_object_pixels():
-    ego = EgoState(np.array([10.0, -5.0]), 0.3, np.zeros(5))
+    ego = EgoState(np.array([10.0, -5.0]), 0.3, np.zeros(7))
     agents = [
         _agent(1, "car", (12.0, 0.5), (1.9, 4.6, 1.6), 0.2, ego),
         _agent(2, "truck", (-14.0, -4.0), (2.5, 9.0, 3.2), 0.0, ego),
@@ -108,7 +108,7 @@ def test_projected_boxes_fall_on_the_rendered_object_pixels():
 
 
 def test_depth_agrees_with_the_ground_and_the_boxes():
-    ego = EgoState(np.array([10.0, -5.0]), 0.3, np.zeros(5))
+    ego = EgoState(np.array([10.0, -5.0]), 0.3, np.zeros(7))
     agents = [
         _agent(1, "car", (9.0, 0.0), (1.9, 4.6, 1.6), 0.4, ego),
         _agent(2, "bus", (-12.0, 2.0), (2.6, 11.5, 3.3), 0.0, ego),
@@ -146,7 +146,7 @@ def test_depth_agrees_with_the_ground_and_the_boxes():
 
 
 def test_rendering_is_deterministic_and_varies_with_the_light():
-    ego = EgoState(np.array([10.0, -5.0]), 0.3, np.zeros(5))
+    ego = EgoState(np.array([10.0, -5.0]), 0.3, np.zeros(7))
     log, frame = _scene([_agent(1, "car", (9.0, 0.0), (1.9, 4.6, 1.6), 0.4, ego)])
     cameras = camera_rig(176, 64)[:2]
     render = lambda light_seed: render_keyframe(  # noqa: E731

@@ -54,6 +54,24 @@ def test_motion_agrees_with_yaw_and_speed(logs):
                     assert agent.velocity @ [math.cos(agent.yaw), math.sin(agent.yaw)] > 0.95 * speed
 
 
+def test_can_bus_agrees_with_the_motion(logs):
+    from drivemamba.data.world import CAN_BUS_FIELDS
+    from drivemamba.model.config import CAN_BUS_FIELDS as MODEL_FIELDS
+
+    assert CAN_BUS_FIELDS == MODEL_FIELDS
+    field = {name: i for i, name in enumerate(CAN_BUS_FIELDS)}
+    log = logs["intersection"]  # a left turn
+    can = np.array([k.ego.can_bus for k in log.keyframes])
+    yaws = np.unwrap([k.ego.yaw for k in log.keyframes])
+    assert yaws[-1] - yaws[0] > 1.0
+    assert (can[:-1, field["yaw_rate"]] * KEYFRAME_DT).sum() == pytest.approx(yaws[-1] - yaws[0], rel=0.05)
+    turning = np.abs(can[:, field["yaw_rate"]]) > 0.1
+    assert turning.any()
+    assert np.all(np.sign(can[turning, field["accel_y"]]) == np.sign(can[turning, field["yaw_rate"]]))  # centripetal
+    assert np.all(np.sign(can[turning, field["steering"]]) == np.sign(can[turning, field["yaw_rate"]]))
+    assert np.allclose(np.hypot(can[:, field["velocity_x"]], can[:, field["velocity_y"]]), can[:, field["speed"]])
+
+
 def test_traffic_drives_on_the_right(logs):
     """Right-hand traffic: oncoming vehicles pass on the ego's left (positive y)."""
     oncoming = 0
