@@ -1,8 +1,11 @@
-"""The data sub-commands: ``drivemamba data generate`` (also ``drivemamba generate``).
+"""The data sub-commands: ``drivemamba data generate`` (also ``drivemamba generate``) and
+``drivemamba data show``.
 
 ``generate`` simulates, renders and writes a drive-log folder in nuScenes format (see
 ``drivemamba.data.generate``); it shows a progress bar, is deterministic under ``--seed`` and
-resumes an interrupted run in the same folder.
+resumes an interrupted run in the same folder. ``show`` writes a PNG of one sample: the six
+cameras with the projected ground-truth boxes and a bird's-eye view of boxes, map and ego
+future.
 """
 
 from __future__ import annotations
@@ -58,6 +61,14 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_show(args: argparse.Namespace) -> int:
+    from drivemamba.data.show import show
+
+    path = show(args.root, args.out, index=args.sample, version=args.version, width=args.width, height=args.height)
+    print(f"wrote {path}")
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``data`` (with ``generate``) and the shortcut ``generate``."""
     data = subparsers.add_parser("data", help="the synthetic world and drive logs in nuScenes format")
@@ -65,3 +76,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     data.set_defaults(func=lambda args: data.print_help() or 0)
     _add_generate_arguments(data_commands.add_parser("generate", help="generate a drive-log folder"))
     _add_generate_arguments(subparsers.add_parser("generate", help="generate a drive-log folder (= data generate)"))
+
+    from drivemamba.data.rig import DEFAULT_HEIGHT, DEFAULT_WIDTH
+
+    show = data_commands.add_parser("show", help="write a PNG of one sample: cameras with boxes, bird's-eye view")
+    show.add_argument("--root", required=True, help="a nuScenes-format folder")
+    show.add_argument("--out", required=True, help="the PNG to write")
+    show.add_argument("--sample", type=int, default=0, help="index of the sample in scene order (default 0)")
+    show.add_argument("--version", default=None, help="table version (default: the generator's)")
+    show.add_argument("--width", type=int, default=DEFAULT_WIDTH, help="camera panel width")
+    show.add_argument("--height", type=int, default=DEFAULT_HEIGHT, help="camera panel height")
+    show.set_defaults(func=_cmd_show)

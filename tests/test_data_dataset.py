@@ -123,3 +123,23 @@ def test_stream_batches_continue_each_stream(dataset):
         stream = [batch[b] for batch in batches]
         assert np.all(np.diff(stream) == 1)  # consecutive frames of one scene
     assert len({i for batch in batches for i in batch}) == 8
+
+
+def test_show_draws_cameras_boxes_and_the_birds_eye_view(folder, tmp_path, capsys):
+    import cv2
+    from drivemamba.cli import main
+    from drivemamba.data.show import CLASS_COLOURS, EGO_FUTURE_COLOUR
+
+    out = tmp_path / "sample.png"
+    assert main(["data", "show", "--root", str(folder), "--out", str(out), "--sample", "5"]) == 0
+    assert "wrote" in capsys.readouterr().out
+    picture = cv2.imread(str(out))
+    h, w = 128, 352
+    assert picture.shape[0] == 2 * h and picture.shape[1] > 3 * w
+    cameras, bev = picture[:, : 3 * w], picture[:, 3 * w :]
+    car = np.all(np.abs(cameras.astype(int) - CLASS_COLOURS["car"]) < 40, axis=-1)
+    assert car.sum() > 20  # box edges drawn in the camera panels
+    future = np.all(bev == EGO_FUTURE_COLOUR, axis=-1)
+    assert future.sum() > 20
+    rows = np.nonzero(future)[0]
+    assert rows.mean() < bev.shape[0] / 2  # the ego drives forward: up the picture
