@@ -84,9 +84,17 @@ class _Direction(nn.Module):
             x = x * mask
         A = -torch.exp(self.A_log.float())
         return selective_scan(
-            x, delta, A, B.transpose(1, 2), C.transpose(1, 2), self.D.float(), z,
-            delta_bias=self.dt_proj.bias.float(), delta_softplus=True, backend=backend,
-        )  # fmt: skip
+            x,
+            delta,
+            A,
+            B.transpose(1, 2),
+            C.transpose(1, 2),
+            self.D.float(),
+            z,
+            delta_bias=self.dt_proj.bias.float(),
+            delta_softplus=True,
+            backend=backend,
+        )
 
 
 class BiMamba(nn.Module):
@@ -135,12 +143,16 @@ class BiMamba(nn.Module):
 
 
 class BiMambaBlock(nn.Module):
-    """Pre-norm residual block around a B-Mamba layer: h + BiMamba(LayerNorm(h))."""
+    """Pre-norm residual block around a B-Mamba layer: h + BiMamba(LayerNorm(h + pos)).
+
+    ``pos`` (optional, like h) is a position embedding added to the layer's input only, so the
+    residual stream carries content and every layer sees the positions afresh (as DETR-style
+    decoders add query positions at every layer)."""
 
     def __init__(self, d_model: int, n_layers: int = 1, backend: str = "auto", **mamba_kwargs) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(d_model)
         self.mixer = BiMamba(d_model, n_layers=n_layers, backend=backend, **mamba_kwargs)
 
-    def forward(self, hidden: Tensor, valid: Tensor | None = None) -> Tensor:
-        return hidden + self.mixer(self.norm(hidden), valid)
+    def forward(self, hidden: Tensor, valid: Tensor | None = None, pos: Tensor | None = None) -> Tensor:
+        return hidden + self.mixer(self.norm(hidden if pos is None else hidden + pos), valid)

@@ -164,15 +164,38 @@ def selective_scan_chunked(
     """
     dtype = u.dtype
     u, delta, A, B, C = (t.float() for t in (u, delta, A, B, C))
-    delta = _prepare_delta(delta, None if delta_bias is None else delta_bias.float(), delta_softplus)
-    dt = delta.unsqueeze(-1)  # [batch, d, L, 1]
-    a = torch.exp(dt * A[None, :, None, :])  # [batch, d, L, N]
-    b = dt * B.transpose(1, 2).unsqueeze(1) * u.unsqueeze(-1)  # [batch, d, L, N]
-    states = _linear_recurrence(a, b, chunk_size)
-    y = torch.einsum("bdln,bnl->bdl", states, C)
+    dt = _prepare_delta(delta, None if delta_bias is None else delta_bias.float(), delta_softplus)
+    batch, d, length = u.shape
+    per_channel = batch * length * A.shape[1]
+    exporting = torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+    if exporting or d * per_channel <= _BLOCK_ELEMENTS:
+        y = _chunked_core(u, dt, A, B, C, chunk_size)
+    else:  # eager: a few channels at a time, so the [.., L, N] temporaries stay in cache
+        step = max(1, _BLOCK_ELEMENTS // per_channel)
+        y = torch.cat(
+            [
+                _chunked_core(u[:, i : i + step], dt[:, i : i + step], A[i : i + step], B, C, chunk_size)
+                for i in range(0, d, step)
+            ],
+            dim=1,
+        )
     D = None if D is None else D.float()
     z = None if z is None else z.float()
     return _finish_output(y, u, D, z).to(dtype)
+
+
+# Eager runs of the chunked form split the channels so that each block's [batch, d, L, N]
+# temporaries hold about this many floats (4 MiB): fresh multi-hundred-MB tensors cost more in
+# page faults than in arithmetic. An exported graph keeps one block (the runtime plans memory).
+_BLOCK_ELEMENTS = 1 << 20
+
+
+def _chunked_core(u: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor, chunk_size: int) -> Tensor:
+    """y = <C_t, x_t> of the recurrence, with dt final (biased, softplus-ed); float32 inputs."""
+    a = torch.exp(dt.unsqueeze(-1) * A[None, :, None, :])  # [batch, d, L, N]
+    b = (dt * u).unsqueeze(-1) * B.transpose(1, 2).unsqueeze(1)  # [batch, d, L, N]
+    states = _linear_recurrence(a, b, chunk_size)
+    return torch.einsum("bdln,bnl->bdl", states, C)
 
 
 @functools.cache

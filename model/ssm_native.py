@@ -136,9 +136,23 @@ class _NativeScan(torch.autograd.Function):
         keep_ypre = z is not None and any(ctx.needs_input_grad)
         ypre = torch.empty_like(u) if keep_ypre else None  # y before the gate, for dz
         status = _lib().drivemamba_scan_fwd(
-            _ptr(u), _ptr(delta), _ptr(A), _ptr(B), _ptr(C), _opt(D), _opt(z), _opt(delta_bias),
-            int(delta_softplus), _ptr(out), _opt(ypre), batch, d, length, A.shape[1], torch.get_num_threads(),
-        )  # fmt: skip
+            _ptr(u),
+            _ptr(delta),
+            _ptr(A),
+            _ptr(B),
+            _ptr(C),
+            _opt(D),
+            _opt(z),
+            _opt(delta_bias),
+            int(delta_softplus),
+            _ptr(out),
+            _opt(ypre),
+            batch,
+            d,
+            length,
+            A.shape[1],
+            torch.get_num_threads(),
+        )
         if status != 0:
             raise RuntimeError(f"native selective scan forward failed (status {status})")
         ctx.save_for_backward(u, delta, A, B, C, D, z, delta_bias, ypre)
@@ -159,10 +173,31 @@ class _NativeScan(torch.autograd.Function):
         dbias = None if delta_bias is None else torch.zeros_like(delta_bias)
         parts = torch.zeros(2, threads, batch, length, n)  # per-thread dB and dC
         status = _lib().drivemamba_scan_bwd(
-            _ptr(u), _ptr(delta), _ptr(A), _ptr(B), _ptr(C), _opt(D), _opt(z), _opt(delta_bias),
-            int(ctx.delta_softplus), _opt(ypre), _ptr(g), _ptr(du), _ptr(ddelta), _ptr(dA),
-            _ptr(parts[0]), _ptr(parts[1]), _opt(dD), _opt(dz), _opt(dbias), batch, d, length, n, threads,
-        )  # fmt: skip
+            _ptr(u),
+            _ptr(delta),
+            _ptr(A),
+            _ptr(B),
+            _ptr(C),
+            _opt(D),
+            _opt(z),
+            _opt(delta_bias),
+            int(ctx.delta_softplus),
+            _opt(ypre),
+            _ptr(g),
+            _ptr(du),
+            _ptr(ddelta),
+            _ptr(dA),
+            _ptr(parts[0]),
+            _ptr(parts[1]),
+            _opt(dD),
+            _opt(dz),
+            _opt(dbias),
+            batch,
+            d,
+            length,
+            n,
+            threads,
+        )
         if status != 0:
             raise RuntimeError(f"native selective scan backward failed (status {status})")
         dB, dC = parts.sum(dim=1).unbind(0)

@@ -20,8 +20,9 @@ def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
     build = tmp_path_factory.mktemp("build")
     # A copy of the tracked tree, so that the build does not write into the checkout.
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, capture_output=True,
-                           text=True, check=True).stdout.split()  # fmt: skip
+    files = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout.split()
     for name in files:
         if (ROOT / name).is_file():
             (build / name).parent.mkdir(parents=True, exist_ok=True)
@@ -53,8 +54,9 @@ def test_installed_wheel_imports_and_builds_the_native_kernel(wheel, tmp_path):
         "print(s.__file__); print(s.available_backends())"
     )
     env = dict(os.environ, PYTHONPATH=str(target), DRIVEMAMBA_CACHE_DIR=str(tmp_path / "cache"))
-    out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
-                         check=True).stdout.splitlines()  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, check=True
+    ).stdout.splitlines()
     assert out[0].startswith(str(target))
     if shutil.which(os.environ.get("CC", "cc")):
         assert "native" in out[1]

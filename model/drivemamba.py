@@ -1,0 +1,261 @@
+"""DriveMamba: image and task tokens through the unified Mamba decoder to every task's outputs.
+
+One call processes one frame of a batch of streams::
+
+    state = model.initial_state(batch_size)
+    outputs, state = model(frame, state)           # names and shapes: drivemamba.model.contract
+
+The frame's images become sensor tokens with depth-based 3D points (``image_tokens``); the task
+tokens are learnable agent and point-level map queries with reference points spread over the
+range, an ego query from the CAN bus (Linear + ReLU) and waypoint tokens. Each decoder block
+runs three B-Mamba layers, each on its own serialised sequence (joint modelling):
+
+1. view correspondence learning (VCL): task tokens with the sensor tokens;
+2. long-term temporal fusion (LTF): task tokens with the memory's tokens (MLN-conditioned);
+3. task relation modelling (TRM): the task tokens alone;
+
+then the block's heads predict from the task tokens (plus their position embedding: residual
+learning), and the refined reference points give the next block's positions, embeddings and
+scan orders (iterative refinement). After the last block the top-K agent queries go into the
+memory. The order VCL -> LTF -> TRM (the paper lists the three without fixing one) lets the
+relation layer see queries that already hold temporal evidence.
+"""
+
+from __future__ import annotations
+
+import torch
+from drivemamba.model import memory as memory_ops
+from drivemamba.model import scan_orders
+from drivemamba.model.bimamba import BiMambaBlock
+from drivemamba.model.config import DriveMambaConfig
+from drivemamba.model.contract import check, frame_spec, state_spec
+from drivemamba.model.embeddings import AGENT, EGO, MAP, SENSOR, PositionEmbedding
+from drivemamba.model.heads import TaskHeads, from_unit
+from drivemamba.model.image_tokens import ImageTokenizer
+from torch import Tensor, nn
+
+
+def _spatial_orders(cfg: DriveMambaConfig, block: int) -> tuple[str, str]:
+    """(VCL order, TRM order) of a block for the configured spatial scan (the paper's scan table)."""
+    alternating = "horizontal" if block % 2 == 0 else "vertical"
+    if cfg.spatial_scan == "hybrid":
+        return alternating, "trajectory_l2g"
+    if cfg.spatial_scan == "horizontal_vertical":
+        return alternating, alternating
+    return cfg.spatial_scan, cfg.spatial_scan
+
+
+class DecoderBlock(nn.Module):
+    """One block of the unified decoder: VCL, LTF and TRM B-Mamba layers and the task heads."""
+
+    def __init__(self, cfg: DriveMambaConfig, index: int) -> None:
+        super().__init__()
+        self.cfg, self.index = cfg, index
+        self.vcl_order, self.trm_order = _spatial_orders(cfg, index)
+        n_layers = 3 * cfg.num_layers  # Mamba's out_proj rescaling counts every residual layer
+
+        def layer() -> BiMambaBlock:
+            return BiMambaBlock(
+                cfg.embed_dim,
+                n_layers=n_layers,
+                backend=cfg.scan_backend,
+                d_state=cfg.d_state,
+                d_conv=cfg.d_conv,
+                expand=cfg.expand,
+            )
+
+        self.vcl = layer() if cfg.use_vcl else None
+        self.ltf = layer() if cfg.use_ltf else None
+        self.trm = layer() if cfg.use_trm else None
+        # Our choices where the paper is silent (they also bring the parameter counts to the
+        # paper's, about 2.7M per block at width 256): each block recomputes its task position
+        # embedding from the refined references with its own projection (DriveTransformer), and
+        # ends with a feed-forward layer on the task tokens, as decoder layers usually do.
+        self.position = PositionEmbedding(cfg.embed_dim, cfg.detection_range)
+        self.ffn_norm = nn.LayerNorm(cfg.embed_dim)
+        self.ffn = (
+            nn.Sequential(
+                nn.Linear(cfg.embed_dim, cfg.ffn_ratio * cfg.embed_dim),
+                nn.GELU(),
+                nn.Linear(cfg.ffn_ratio * cfg.embed_dim, cfg.embed_dim),
+            )
+            if cfg.ffn_ratio
+            else None
+        )
+        self.heads = TaskHeads(cfg)
+
+    def _scan(self, layer: BiMambaBlock, tokens: Tensor, pos: Tensor, perm: Tensor, valid: Tensor | None) -> Tensor:
+        """Run ``layer`` on the tokens in the order ``perm`` and put the outputs back in place."""
+        out = layer(
+            scan_orders.apply_order(tokens, perm),
+            None if valid is None else scan_orders.apply_order(valid, perm),
+            scan_orders.apply_order(pos, perm),
+        )
+        return scan_orders.undo_order(out, perm)
+
+    def forward(
+        self,
+        task: Tensor,
+        task_pos: Tensor,
+        task_xy: Tensor,
+        waypoint_xy: Tensor,
+        sensor: dict[str, Tensor],
+        memory: dict[str, Tensor] | None,
+    ) -> Tensor:
+        """task [B, Nt, C] content, task_pos [B, Nt, C], task_xy [B, Nt, 2] (detached references),
+        waypoint_xy [B, Tw, 2] (the current plan); returns the updated task tokens."""
+        cfg, n_task = self.cfg, task.shape[1]
+        grid = scan_orders.BevGrid(cfg.bev_grid, cfg.bev_grid, *cfg.map_range)
+        if self.vcl is not None:
+            tokens = torch.cat([task, sensor["tokens"]], dim=1)
+            pos = torch.cat([task_pos, sensor["pos"]], dim=1)
+            xy = torch.cat([task_xy, sensor["points"][..., :2]], dim=1)
+            perm = scan_orders.scan_order(
+                self.vcl_order, xy, waypoints=waypoint_xy, grid=grid, n_interp=cfg.trajectory_points
+            )
+            task = self._scan(self.vcl, tokens, pos, perm, None)[:, :n_task]
+        if self.ltf is not None and memory is not None:
+            tokens = torch.cat([task, memory["content"]], dim=1)
+            pos = torch.cat([task_pos, memory["pos"]], dim=1)
+            xy = torch.cat([task_xy, memory["position"][..., :2]], dim=1)
+            valid = torch.cat([torch.ones_like(task[..., 0], dtype=torch.bool), memory["valid"]], dim=1)
+            frame = torch.cat([torch.zeros_like(task[..., 0], dtype=torch.long), memory["frame"]], dim=1)
+            perm = scan_orders.scan_order(cfg.temporal_scan, xy, valid, frame=frame, grid=grid)
+            task = self._scan(self.ltf, tokens, pos, perm, valid)[:, :n_task]
+        if self.trm is not None:
+            perm = scan_orders.scan_order(
+                self.trm_order, task_xy, waypoints=waypoint_xy, grid=grid, n_interp=cfg.trajectory_points
+            )
+            task = self._scan(self.trm, task, task_pos, perm, None)
+        if self.ffn is not None:
+            task = task + self.ffn(self.ffn_norm(task + task_pos))
+        return task
+
+
+class DriveMamba(nn.Module):
+    """The whole model; see the module docstring."""
+
+    def __init__(self, cfg: DriveMambaConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.embed_dim
+        self.image_tokens = ImageTokenizer(cfg)
+        self.position = PositionEmbedding(c, cfg.detection_range)
+        self.agent_queries = nn.Parameter(torch.randn(cfg.num_agent_queries, c) * 0.02)
+        self.map_queries = nn.Parameter(torch.randn(cfg.num_map_queries, c) * 0.02)
+        self.waypoint_queries = nn.Parameter(torch.randn(cfg.num_waypoints, c) * 0.02)
+        # Reference points, learnable, spread uniformly over each range (unit coordinates).
+        self.agent_ref = nn.Parameter(torch.rand(cfg.num_agent_queries, 2))
+        self.map_ref = nn.Parameter(torch.rand(cfg.num_map_queries, 2))
+        self.ego_query = nn.Sequential(nn.Linear(cfg.can_bus_dim, c), nn.ReLU())
+        self.memory_content_norm = memory_ops.MotionLayerNorm(c)
+        self.memory_pos_norm = memory_ops.MotionLayerNorm(c)
+        self.blocks = nn.ModuleList(DecoderBlock(cfg, i) for i in range(cfg.num_layers))
+        task_ids = [AGENT] * cfg.num_agent_queries + [MAP] * cfg.num_map_queries + [EGO] * (1 + cfg.num_waypoints)
+        self.register_buffer("task_ids", torch.tensor(task_ids), persistent=False)
+
+    def initial_state(self, batch_size: int, device: torch.device | str | None = None) -> dict[str, Tensor]:
+        """Empty memory for ``batch_size`` new streams."""
+        return memory_ops.empty_state(self.cfg, batch_size, device or self.agent_queries.device)
+
+    def forward(
+        self, frame: dict[str, Tensor], state: dict[str, Tensor]
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        cfg = self.cfg
+        batch = check(frame, frame_spec(cfg), "frame")
+        if check(state, state_spec(cfg), "state") != batch:
+            raise ValueError("frame and state have different batch sizes")
+        command = frame["command"].clamp(0, cfg.num_commands - 1)
+
+        # sensor tokens and their position embedding (BEV position of the depth-based 3D point)
+        image = self.image_tokens(frame["images"], frame["intrinsics"], frame["cam_to_ego"])
+        sensor_xy = image["points"][..., :2]
+        sensor_task = torch.full_like(sensor_xy[0, :, 0], SENSOR, dtype=torch.long)
+        image["pos"] = self.position(sensor_xy, torch.zeros_like(sensor_xy[..., 0]), sensor_task)
+
+        # memory seen from this frame, MLN-conditioned on motion (content and positions separately)
+        memory = None
+        if cfg.use_ltf:
+            memory = memory_ops.memory_in_current_frame(state, frame["ego_to_global"], frame["time_delta"], cfg)
+            agent_task = torch.full_like(memory["frame"][0], AGENT)
+            memory_pos = self.position(memory["position"][..., :2], memory["age"], agent_task)
+            memory["pos"] = self.memory_pos_norm(memory_pos, memory["motion"])
+            memory["content"] = self.memory_content_norm(state["memory_embedding"], memory["motion"])
+
+        # task tokens and their initial references
+        ego = self.ego_query(frame["can_bus"]).unsqueeze(1)  # [B, 1, C]
+        task = torch.cat(
+            [
+                self.agent_queries.expand(batch, -1, -1),
+                self.map_queries.expand(batch, -1, -1),
+                ego,
+                self.waypoint_queries.expand(batch, -1, -1),
+            ],
+            dim=1,
+        )
+        agent_ref = from_unit(self.agent_ref.clamp(0, 1), cfg.detection_range)
+        agent_ref = agent_ref.expand(batch, -1, -1)
+        map_ref = from_unit(self.map_ref.clamp(0, 1), cfg.map_range).expand(batch, -1, -1)
+        plan_ref = torch.zeros(batch, cfg.num_commands, cfg.num_waypoints, 2, device=task.device)
+        initial_refs = (agent_ref, map_ref, plan_ref)
+
+        outputs: dict[str, Tensor] = {}
+        na, nm = cfg.num_agent_queries, cfg.num_map_queries
+        for i, block in enumerate(self.blocks):
+            waypoint_xy = plan_ref.gather(1, command.view(-1, 1, 1, 1).expand(-1, 1, cfg.num_waypoints, 2)).squeeze(1)
+            task_xy = torch.cat([agent_ref, map_ref, torch.zeros_like(ego[..., :2]), waypoint_xy], dim=1).detach()
+            task_pos = block.position(task_xy, torch.zeros_like(task_xy[..., 0]), self.task_ids)
+            task = block(task, task_pos, task_xy, waypoint_xy.detach(), image, memory)
+            head_in = task + task_pos if cfg.residual_learning else task
+            agents, maps = head_in[:, :na], head_in[:, na : na + nm]
+            ego_tok, waypoints = head_in[:, na + nm : na + nm + 1], head_in[:, na + nm + 1 :]
+            refs = (agent_ref, map_ref, plan_ref) if cfg.iterative_refinement else initial_refs
+            # The initial references are learnable (they learn through the first block's boxes);
+            # refined ones were detached above.
+            pred = block.heads(agents, maps, ego_tok, waypoints, *refs, command)
+            if cfg.iterative_refinement:
+                agent_ref = pred["boxes"][..., :2].detach()
+                map_ref = pred["map_points"].flatten(1, 2).detach()
+                plan_ref = pred["plan"].detach()
+            if self.training:
+                outputs.update({f"block{i}.{k}": v for k, v in pred.items()})
+
+        outputs.update(pred)
+        outputs["depth"] = image["depth"]
+        if self.training:
+            outputs["depth_logits"] = image["depth_logits"]
+
+        scores = pred["agent_logits"].sigmoid().amax(dim=-1)
+        new_state = memory_ops.push(
+            state, task[:, :na], scores, pred["boxes"], frame["ego_to_global"], frame["time_delta"], cfg
+        )
+        return outputs, new_state
+
+
+def example_frame(cfg: DriveMambaConfig, batch_size: int = 1, seed: int = 0) -> dict[str, Tensor]:
+    """A valid frame: random images, the default six-camera rig, a plausible pose and CAN bus."""
+    import numpy as np
+    from drivemamba.data.rig import camera_rig
+
+    g = torch.Generator().manual_seed(seed)
+    rig = {cam.name: cam for cam in camera_rig(cfg.image_width, cfg.image_height)}
+    intrinsics = torch.tensor(np.stack([rig[name].intrinsics for name in cfg.cameras]), dtype=torch.float32)
+    cam_to_ego = torch.tensor(np.stack([rig[name].cam_to_ego for name in cfg.cameras]), dtype=torch.float32)
+    yaw = torch.rand(batch_size, generator=g) * 2 * torch.pi
+    pose = torch.eye(4).repeat(batch_size, 1, 1)
+    pose[:, 0, 0], pose[:, 0, 1], pose[:, 1, 0], pose[:, 1, 1] = yaw.cos(), -yaw.sin(), yaw.sin(), yaw.cos()
+    pose[:, :2, 3] = torch.rand(batch_size, 2, generator=g) * 400 - 200
+    speed = torch.rand(batch_size, generator=g) * 15
+    can_bus = torch.zeros(batch_size, cfg.can_bus_dim)
+    can_bus[:, 0], can_bus[:, 1] = speed, speed
+    return {
+        "images": torch.randint(
+            0, 256, (batch_size, cfg.num_cameras, 3, cfg.image_height, cfg.image_width), generator=g, dtype=torch.uint8
+        ),
+        "intrinsics": intrinsics.expand(batch_size, -1, -1, -1).clone(),
+        "cam_to_ego": cam_to_ego.expand(batch_size, -1, -1, -1).clone(),
+        "ego_to_global": pose,
+        "time_delta": torch.full((batch_size,), 0.5),
+        "can_bus": can_bus,
+        "command": torch.full((batch_size,), 2, dtype=torch.long),
+    }
