@@ -24,6 +24,7 @@ COMMAND_MODULES = (
 
 def _cmd_version(args: argparse.Namespace) -> int:
     import torch
+
     from drivemamba.model.ssm import available_backends
 
     print(f"drivemamba {__version__}")

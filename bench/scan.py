@@ -15,6 +15,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
+
 from drivemamba.model.ssm import available_backends, selective_scan
 
 

@@ -26,8 +26,9 @@ import math
 
 import torch
 import torch.nn.functional as F
-from drivemamba.model.ssm import selective_scan
 from torch import Tensor, nn
+
+from drivemamba.model.ssm import selective_scan
 
 # delta of an invalid token: softplus(-100 + bias) underflows to 0 for any bias below ~10.
 INVALID_DELTA = 100.0

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+
 from drivemamba.model.config import DriveMambaConfig
 
 

@@ -24,6 +24,8 @@ relation layer see queries that already hold temporal evidence.
 from __future__ import annotations
 
 import torch
+from torch import Tensor, nn
+
 from drivemamba.model import memory as memory_ops
 from drivemamba.model import scan_orders
 from drivemamba.model.bimamba import BiMambaBlock
@@ -32,7 +34,7 @@ from drivemamba.model.contract import check, frame_spec, state_spec
 from drivemamba.model.embeddings import AGENT, EGO, MAP, SENSOR, PositionEmbedding
 from drivemamba.model.heads import TaskHeads, from_unit
 from drivemamba.model.image_tokens import ImageTokenizer
-from torch import Tensor, nn
+from drivemamba.model.profiling import section
 
 
 def _spatial_orders(cfg: DriveMambaConfig, block: int) -> tuple[str, str]:
@@ -84,14 +86,17 @@ class DecoderBlock(nn.Module):
         )
         self.heads = TaskHeads(cfg)
 
-    def _scan(self, layer: BiMambaBlock, tokens: Tensor, pos: Tensor, perm: Tensor, valid: Tensor | None) -> Tensor:
+    def _scan(
+        self, name: str, layer: BiMambaBlock, tokens: Tensor, pos: Tensor, perm: Tensor, valid: Tensor | None
+    ) -> Tensor:
         """Run ``layer`` on the tokens in the order ``perm`` and put the outputs back in place."""
-        out = layer(
-            scan_orders.apply_order(tokens, perm),
-            None if valid is None else scan_orders.apply_order(valid, perm),
-            scan_orders.apply_order(pos, perm),
-        )
-        return scan_orders.undo_order(out, perm)
+        with section("serialisation"):
+            tokens, pos = scan_orders.apply_order(tokens, perm), scan_orders.apply_order(pos, perm)
+            valid = None if valid is None else scan_orders.apply_order(valid, perm)
+        with section(name):
+            out = layer(tokens, valid, pos)
+        with section("serialisation"):
+            return scan_orders.undo_order(out, perm)
 
     def forward(
         self,
@@ -106,29 +111,32 @@ class DecoderBlock(nn.Module):
         waypoint_xy [B, Tw, 2] (the current plan); returns the updated task tokens."""
         cfg, n_task = self.cfg, task.shape[1]
         grid = scan_orders.BevGrid(cfg.bev_grid, cfg.bev_grid, *cfg.map_range)
+        n_interp = cfg.trajectory_points
         if self.vcl is not None:
-            tokens = torch.cat([task, sensor["tokens"]], dim=1)
-            pos = torch.cat([task_pos, sensor["pos"]], dim=1)
-            xy = torch.cat([task_xy, sensor["points"][..., :2]], dim=1)
-            perm = scan_orders.scan_order(
-                self.vcl_order, xy, waypoints=waypoint_xy, grid=grid, n_interp=cfg.trajectory_points
-            )
-            task = self._scan(self.vcl, tokens, pos, perm, None)[:, :n_task]
+            with section("serialisation"):
+                tokens = torch.cat([task, sensor["tokens"]], dim=1)
+                pos = torch.cat([task_pos, sensor["pos"]], dim=1)
+                xy = torch.cat([task_xy, sensor["points"][..., :2]], dim=1)
+                perm = scan_orders.scan_order(self.vcl_order, xy, waypoints=waypoint_xy, grid=grid, n_interp=n_interp)
+            task = self._scan("vcl", self.vcl, tokens, pos, perm, None)[:, :n_task]
         if self.ltf is not None and memory is not None:
-            tokens = torch.cat([task, memory["content"]], dim=1)
-            pos = torch.cat([task_pos, memory["pos"]], dim=1)
-            xy = torch.cat([task_xy, memory["position"][..., :2]], dim=1)
-            valid = torch.cat([torch.ones_like(task[..., 0], dtype=torch.bool), memory["valid"]], dim=1)
-            frame = torch.cat([torch.zeros_like(task[..., 0], dtype=torch.long), memory["frame"]], dim=1)
-            perm = scan_orders.scan_order(cfg.temporal_scan, xy, valid, frame=frame, grid=grid)
-            task = self._scan(self.ltf, tokens, pos, perm, valid)[:, :n_task]
+            with section("serialisation"):
+                tokens = torch.cat([task, memory["content"]], dim=1)
+                pos = torch.cat([task_pos, memory["pos"]], dim=1)
+                xy = torch.cat([task_xy, memory["position"][..., :2]], dim=1)
+                valid = torch.cat([torch.ones_like(task[..., 0], dtype=torch.bool), memory["valid"]], dim=1)
+                frame = torch.cat([torch.zeros_like(task[..., 0], dtype=torch.long), memory["frame"]], dim=1)
+                perm = scan_orders.scan_order(cfg.temporal_scan, xy, valid, frame=frame, grid=grid)
+            task = self._scan("ltf", self.ltf, tokens, pos, perm, valid)[:, :n_task]
         if self.trm is not None:
-            perm = scan_orders.scan_order(
-                self.trm_order, task_xy, waypoints=waypoint_xy, grid=grid, n_interp=cfg.trajectory_points
-            )
-            task = self._scan(self.trm, task, task_pos, perm, None)
+            with section("serialisation"):
+                perm = scan_orders.scan_order(
+                    self.trm_order, task_xy, waypoints=waypoint_xy, grid=grid, n_interp=n_interp
+                )
+            task = self._scan("trm", self.trm, task, task_pos, perm, None)
         if self.ffn is not None:
-            task = task + self.ffn(self.ffn_norm(task + task_pos))
+            with section("ffn"):
+                task = task + self.ffn(self.ffn_norm(task + task_pos))
         return task
 
 
@@ -158,6 +166,15 @@ class DriveMamba(nn.Module):
         """Empty memory for ``batch_size`` new streams."""
         return memory_ops.empty_state(self.cfg, batch_size, device or self.agent_queries.device)
 
+    def _memory_tokens(self, state: dict[str, Tensor], frame: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The memory in the current frame, with MLN-conditioned content and position embedding."""
+        memory = memory_ops.memory_in_current_frame(state, frame["ego_to_global"], frame["time_delta"], self.cfg)
+        agent_task = torch.full_like(memory["frame"][0], AGENT)
+        memory_pos = self.position(memory["position"][..., :2], memory["age"], agent_task)
+        memory["pos"] = self.memory_pos_norm(memory_pos, memory["motion"])
+        memory["content"] = self.memory_content_norm(state["memory_embedding"], memory["motion"])
+        return memory
+
     def forward(
         self, frame: dict[str, Tensor], state: dict[str, Tensor]
     ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
@@ -169,18 +186,16 @@ class DriveMamba(nn.Module):
 
         # sensor tokens and their position embedding (BEV position of the depth-based 3D point)
         image = self.image_tokens(frame["images"], frame["intrinsics"], frame["cam_to_ego"])
-        sensor_xy = image["points"][..., :2]
-        sensor_task = torch.full_like(sensor_xy[0, :, 0], SENSOR, dtype=torch.long)
-        image["pos"] = self.position(sensor_xy, torch.zeros_like(sensor_xy[..., 0]), sensor_task)
+        with section("embeddings"):
+            sensor_xy = image["points"][..., :2]
+            sensor_task = torch.full_like(sensor_xy[0, :, 0], SENSOR, dtype=torch.long)
+            image["pos"] = self.position(sensor_xy, torch.zeros_like(sensor_xy[..., 0]), sensor_task)
 
         # memory seen from this frame, MLN-conditioned on motion (content and positions separately)
         memory = None
         if cfg.use_ltf:
-            memory = memory_ops.memory_in_current_frame(state, frame["ego_to_global"], frame["time_delta"], cfg)
-            agent_task = torch.full_like(memory["frame"][0], AGENT)
-            memory_pos = self.position(memory["position"][..., :2], memory["age"], agent_task)
-            memory["pos"] = self.memory_pos_norm(memory_pos, memory["motion"])
-            memory["content"] = self.memory_content_norm(state["memory_embedding"], memory["motion"])
+            with section("memory"):
+                memory = self._memory_tokens(state, frame)
 
         # task tokens and their initial references
         ego = self.ego_query(frame["can_bus"]).unsqueeze(1)  # [B, 1, C]
@@ -204,7 +219,8 @@ class DriveMamba(nn.Module):
         for i, block in enumerate(self.blocks):
             waypoint_xy = plan_ref.gather(1, command.view(-1, 1, 1, 1).expand(-1, 1, cfg.num_waypoints, 2)).squeeze(1)
             task_xy = torch.cat([agent_ref, map_ref, torch.zeros_like(ego[..., :2]), waypoint_xy], dim=1).detach()
-            task_pos = block.position(task_xy, torch.zeros_like(task_xy[..., 0]), self.task_ids)
+            with section("embeddings"):
+                task_pos = block.position(task_xy, torch.zeros_like(task_xy[..., 0]), self.task_ids)
             task = block(task, task_pos, task_xy, waypoint_xy.detach(), image, memory)
             head_in = task + task_pos if cfg.residual_learning else task
             agents, maps = head_in[:, :na], head_in[:, na : na + nm]
@@ -212,7 +228,8 @@ class DriveMamba(nn.Module):
             refs = (agent_ref, map_ref, plan_ref) if cfg.iterative_refinement else initial_refs
             # The initial references are learnable (they learn through the first block's boxes);
             # refined ones were detached above.
-            pred = block.heads(agents, maps, ego_tok, waypoints, *refs, command)
+            with section("heads"):
+                pred = block.heads(agents, maps, ego_tok, waypoints, *refs, command)
             if cfg.iterative_refinement:
                 agent_ref = pred["boxes"][..., :2].detach()
                 map_ref = pred["map_points"].flatten(1, 2).detach()
@@ -225,16 +242,18 @@ class DriveMamba(nn.Module):
         if self.training:
             outputs["depth_logits"] = image["depth_logits"]
 
-        scores = pred["agent_logits"].sigmoid().amax(dim=-1)
-        new_state = memory_ops.push(
-            state, task[:, :na], scores, pred["boxes"], frame["ego_to_global"], frame["time_delta"], cfg
-        )
+        with section("memory"):
+            scores = pred["agent_logits"].sigmoid().amax(dim=-1)
+            new_state = memory_ops.push(
+                state, task[:, :na], scores, pred["boxes"], frame["ego_to_global"], frame["time_delta"], cfg
+            )
         return outputs, new_state
 
 
 def example_frame(cfg: DriveMambaConfig, batch_size: int = 1, seed: int = 0) -> dict[str, Tensor]:
     """A valid frame: random images, the default six-camera rig, a plausible pose and CAN bus."""
     import numpy as np
+
     from drivemamba.data.rig import camera_rig
 
     g = torch.Generator().manual_seed(seed)

@@ -9,8 +9,9 @@ next block's references.
 from __future__ import annotations
 
 import torch
-from drivemamba.model.config import DriveMambaConfig
 from torch import Tensor, nn
+
+from drivemamba.model.config import DriveMambaConfig
 
 
 def mlp_head(dim: int, out: int) -> nn.Sequential:

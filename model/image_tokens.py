@@ -14,11 +14,13 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 import torchvision
+from torch import Tensor, nn
+from torchvision.models.vision_transformer import Encoder as VitEncoder
+
 from drivemamba.model.bimamba import BiMambaBlock
 from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.geometry import invert_intrinsics
-from torch import Tensor, nn
-from torchvision.models.vision_transformer import Encoder as VitEncoder
+from drivemamba.model.profiling import section
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -112,7 +114,14 @@ class ImageTokenizer(nn.Module):
 
     def forward(self, images: Tensor, intrinsics: Tensor, cam_to_ego: Tensor) -> dict[str, Tensor]:
         batch, n_cam = images.shape[:2]
-        feats = self.features(images.flatten(0, 1))  # [B * Ncam, C, h, w]
+        with section("backbone"):
+            feats = self.features(images.flatten(0, 1))  # [B * Ncam, C, h, w]
+        with section("depth"):
+            return self._depth_and_points(feats, batch, n_cam, intrinsics, cam_to_ego)
+
+    def _depth_and_points(
+        self, feats: Tensor, batch: int, n_cam: int, intrinsics: Tensor, cam_to_ego: Tensor
+    ) -> dict[str, Tensor]:
         depth_logits = self.depth_net(feats)
         depth_prob = depth_logits.softmax(dim=1)
         depth = (depth_prob * self.depth_centres.view(1, -1, 1, 1)).sum(1)  # [B * Ncam, h, w]

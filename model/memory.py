@@ -15,11 +15,12 @@ change no output whatever they hold.
 from __future__ import annotations
 
 import torch
+from torch import Tensor, nn
+
 from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.contract import state_spec
 from drivemamba.model.embeddings import sine_encoding
 from drivemamba.model.geometry import invert_rigid, transform_points
-from torch import Tensor, nn
 
 MOTION_FEATURES = 2 + 1 + 12  # velocity, age, relative pose [:3, :]
 MOTION_ENCODING = 12  # sine-encoding dims per motion feature

@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+
 from drivemamba.model.bimamba import BiMamba, BiMambaBlock
 from drivemamba.model.ssm import available_backends
 

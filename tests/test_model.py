@@ -7,11 +7,12 @@ import math
 
 import pytest
 import torch
+from safetensors.torch import load, save
+
 from drivemamba.model import memory as memory_ops
 from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.contract import check, frame_spec, output_spec, state_spec
 from drivemamba.model.drivemamba import DriveMamba, example_frame
-from safetensors.torch import load, save
 
 
 @pytest.fixture(scope="module")

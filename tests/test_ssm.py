@@ -10,6 +10,7 @@ import textwrap
 
 import pytest
 import torch
+
 from drivemamba.model import ssm
 from drivemamba.model.ssm import available_backends, selective_scan, selective_scan_reference
 
