@@ -8,6 +8,7 @@ import math
 
 import pytest
 import torch
+
 from drivemamba.model import scan_orders as so
 from drivemamba.model.scan_orders import BevGrid, Order
 
