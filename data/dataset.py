@@ -37,6 +37,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
+
 from drivemamba.data import nuscenes_format as nf
 from drivemamba.data.rig import CAMERA_NAMES, DEFAULT_HEIGHT, DEFAULT_WIDTH
 
@@ -66,16 +67,23 @@ def fit_image(image: np.ndarray, intrinsics: np.ndarray, width: int, height: int
     import cv2
 
     h, w = image.shape[:2]
-    scale = width / w
-    k = intrinsics.astype(np.float64).copy()
     if (w, h) != (width, height):
+        scale = width / w
         new_h = round(h * scale)
         image = cv2.resize(image, (width, new_h), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
         top = new_h - height
         image = image[top:] if top >= 0 else np.pad(image, ((-top, 0), (0, 0), (0, 0)))
+    return image, fit_intrinsics(intrinsics, w, h, width, height)
+
+
+def fit_intrinsics(intrinsics: np.ndarray, width_in: int, height_in: int, width: int, height: int) -> np.ndarray:
+    """The intrinsics that ``fit_image`` gives for an image of ``width_in`` x ``height_in``."""
+    k = intrinsics.astype(np.float64).copy()
+    if (width_in, height_in) != (width, height):
+        scale = width / width_in
         k[:2] *= scale
-        k[1, 2] -= top
-    return image, k
+        k[1, 2] -= round(height_in * scale) - height
+    return k
 
 
 class DriveLogDataset:
@@ -153,6 +161,14 @@ class DriveLogDataset:
     # --- one item ----------------------------------------------------------------------------
 
     def __getitem__(self, index: int) -> dict:
+        return self._item(index, with_images=True)
+
+    def item_without_images(self, index: int) -> dict:
+        """The item without reading the image files (no ``images`` in the frame): for what
+        learns from the ego's status and the targets only."""
+        return self._item(index, with_images=False)
+
+    def _item(self, index: int, with_images: bool) -> dict:
         import torch
 
         token = self.samples[index]
@@ -167,9 +183,14 @@ class DriveLogDataset:
         for camera in self.cameras:
             sd = self.nusc.get("sample_data", sample["data"][camera])
             calib = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-            image = _read_rgb(self.dataroot / sd["filename"])
-            image, k = fit_image(image, np.array(calib["camera_intrinsic"]), self.width, self.height)
-            images.append(image.transpose(2, 0, 1))
+            if with_images:
+                image = _read_rgb(self.dataroot / sd["filename"])
+                image, k = fit_image(image, np.array(calib["camera_intrinsic"]), self.width, self.height)
+                images.append(image.transpose(2, 0, 1))
+            else:
+                k = fit_intrinsics(
+                    np.array(calib["camera_intrinsic"]), sd["width"], sd["height"], self.width, self.height
+                )
             intrinsics.append(k)
             cam_to_ego.append(pose_matrix(calib["rotation"], calib["translation"]))
             if self.load_depth:
@@ -177,7 +198,7 @@ class DriveLogDataset:
 
         ego_future, ego_valid = self._ego_future(token, global_to_ego)
         frame = {
-            "images": torch.from_numpy(np.stack(images)),
+            "images": torch.from_numpy(np.stack(images)) if with_images else None,
             "intrinsics": torch.tensor(np.stack(intrinsics), dtype=torch.float32),
             "cam_to_ego": torch.tensor(np.stack(cam_to_ego), dtype=torch.float32),
             "ego_to_global": torch.tensor(ego_to_global, dtype=torch.float32),
@@ -197,6 +218,8 @@ class DriveLogDataset:
             "map_points": torch.tensor(map_points, dtype=torch.float32).reshape(-1, MAP_POINTS, 2),
             "map_labels": torch.tensor(np.array(map_labels, np.int64)),
         }
+        if not with_images:
+            del frame["images"]
         if self.load_depth:
             targets["depth"] = torch.tensor(np.stack(depths), dtype=torch.float32)
         meta = {

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import logging
 import os
 import warnings
 from collections import Counter
@@ -25,6 +26,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
 from drivemamba.data import nuscenes_format as nf
 from drivemamba.data.rig import CAMERA_NAMES, DEFAULT_HEIGHT, DEFAULT_WIDTH, Camera, camera_rig
 from drivemamba.data.world import (
@@ -121,11 +123,17 @@ def _write_map_mask(out: Path) -> None:
 
 
 def _quiet_simulate(spec: SceneSpec) -> SceneLog:
-    """highway-env prints route notices and gymnasium warns about its API: keep them out of
-    the progress bar."""
-    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-        warnings.simplefilter("ignore")
-        return simulate_scene(spec)
+    """highway-env logs route notices and gymnasium warns about its API: keep them out of the
+    progress bar."""
+    library_logger = logging.getLogger("highway_env")
+    level = library_logger.level
+    library_logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            return simulate_scene(spec)
+    finally:
+        library_logger.setLevel(level)
 
 
 def build_scene(
@@ -138,6 +146,7 @@ def build_scene(
     """Simulate scene ``index``, write its images and depth maps, and return its table rows
     and extras (the fragment that ``assemble`` merges)."""
     import cv2
+
     from drivemamba.data.render import render_keyframe, scene_lighting
 
     spec = scene_spec(options, index)
@@ -422,10 +431,10 @@ def summarize(events: dict[str, dict], num_samples: int, num_annotations: int) -
 
 def format_summary(summary: dict) -> str:
     """The event table of a summary, one row per split."""
-    header = f"{'split':<12}" + "".join(f"{e:>18}" for e in EVENTS)
-    rows = [header]
+    width = max(len(e) for e in EVENTS) + 2
+    rows = [f"{'split':<12}" + "".join(f"{e:>{width}}" for e in EVENTS)]
     for split, counts in summary["events"].items():
-        rows.append(f"{split:<12}" + "".join(f"{counts[e]:>18}" for e in EVENTS))
+        rows.append(f"{split:<12}" + "".join(f"{counts[e]:>{width}}" for e in EVENTS))
     return "\n".join(rows)
 
 
