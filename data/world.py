@@ -78,6 +78,9 @@ _EGO_SPEED: dict[str, tuple[float, float]] = {
     "intersection": (7.0, 9.0),
 }
 
+# Scenarios with straight shoulders where rows of cones or barriers stand beside the road.
+ROADSIDE_SCENARIOS = ("highway", "exit", "merge", "two_way", "u_turn")
+
 # CAN bus vector order, as the model reads it (DESIGN.md section 4).
 # (drivemamba.model.config.CAN_BUS_FIELDS is the same tuple; a test keeps them equal.)
 CAN_BUS_FIELDS: tuple[str, ...] = ("speed", "velocity_x", "velocity_y", "accel_x", "accel_y", "yaw_rate", "steering")
@@ -386,6 +389,10 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
         obj.LENGTH, obj.WIDTH = max(obj.LENGTH, 1.0), obj.WIDTH
         obj.dm_id = next(next_id)
 
+    roadside = 0
+    if spec.scenario in ROADSIDE_SCENARIOS and rng.random() < 0.7:
+        roadside = _place_roadside(road, ego, rng, lambda: next(next_id), Obstacle)
+
     event = spec.event or str(rng.choice(SCENARIO_EVENTS[spec.scenario]))
     total_keyframes = spec.num_keyframes + FUTURE_KEYFRAMES
     # Events happen within the logged part, early enough that their effect is logged too.
@@ -529,7 +536,7 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
         num_logged=spec.num_keyframes,
         lane_surfaces=lane_surfaces,
         map_lines=map_lines,
-        info={"ego_crashed": bool(ego.crashed)},
+        info={"ego_crashed": bool(ego.crashed), "roadside_objects": roadside},
     )
 
 
@@ -597,22 +604,55 @@ def _undo_overlaps(road, rng: np.random.Generator) -> None:
                 break
 
 
-def _lane_ahead(road, ego, distance: float):
-    """The lane and longitudinal position ``distance`` metres ahead of the ego along its route,
-    or None where the road ends first."""
+def _lane_ahead(road, ego, distance: float, with_index: bool = False):
+    """The lane and longitudinal position ``distance`` metres ahead of the ego along its route
+    (with the lane's index first if ``with_index``), or None where the road ends first."""
     lane_index = ego.lane_index
     lane = road.network.get_lane(lane_index)
     s = lane.local_coordinates(ego.position)[0] + distance
+    route = list(ego.route or [])  # next_lane pops what it passes: walk a copy, not the ego's own route
     for _ in range(6):
         if s <= lane.length - 10.0:
-            return lane, s
+            return (lane_index, lane, s) if with_index else (lane, s)
         s -= lane.length
         end = lane.position(lane.length, 0.0)
-        next_index = road.network.next_lane(lane_index, route=ego.route, position=end, np_random=road.np_random)
+        next_index = road.network.next_lane(lane_index, route=route, position=end, np_random=road.np_random)
         if next_index == lane_index:
             return None
         lane_index, lane = next_index, road.network.get_lane(next_index)
     return None
+
+
+def _place_roadside(road, ego, rng: np.random.Generator, new_id, obstacle_class) -> int:
+    """A row of traffic cones or barriers on the shoulder somewhere ahead (never on a lane:
+    traffic ignores them). Returns how many were placed."""
+    ahead = _lane_ahead(road, ego, float(rng.uniform(15.0, 120.0)), with_index=True)
+    if ahead is None:
+        return 0
+    (from_node, to_node, _), _, s = ahead
+    group = road.network.graph[from_node][to_node]
+    right = rng.random() < 0.75
+    edge = group[-1] if right else group[0]  # highway-env numbers the lanes from the left
+    cls = "barrier" if rng.random() < 0.5 else "traffic_cone"
+    spacing = 2.7 if cls == "barrier" else float(rng.uniform(2.5, 5.0))
+    offset = (1.0 if right else -1.0) * (edge.width_at(s) / 2 + float(rng.uniform(1.4, 2.4)))
+    lanes = [lane for to_dict in road.network.graph.values() for ls in to_dict.values() for lane in ls]
+    placed = 0
+    for k in range(int(rng.integers(3, 9))):
+        s_k = s + k * spacing
+        if s_k > edge.length:
+            break
+        position = edge.position(s_k, offset)
+        if any(lane.on_lane(position, margin=0.5) for lane in lanes):
+            continue
+        # A barrier's long side (its width) runs along the road.
+        heading = edge.heading_at(s_k) + (math.pi / 2 if cls == "barrier" else 0.0)
+        obstacle = obstacle_class(road, position, heading)
+        _set_size(obstacle, cls, rng)
+        obstacle.dm_id = new_id()
+        road.objects.append(obstacle)
+        placed += 1
+    return placed
 
 
 def _clear_lane_stretch(road, ego, lane, s_start: float, s_end: float) -> None:

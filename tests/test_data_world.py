@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+
 from drivemamba.data.nuscenes_format import driving_command, world_to_ego_xy
 from drivemamba.data.world import (
     KEYFRAME_DT,
@@ -95,6 +96,20 @@ def test_objects_have_class_sizes(logs):
                 assert agent.center[2] == pytest.approx(agent.size[2] / 2)
                 seen.add(agent.cls)
     assert {"car", "truck", "bus"} <= seen
+
+
+def test_roadside_cones_and_barriers_stand_off_the_lanes():
+    from shapely.geometry import Point, Polygon
+
+    log = simulate_scene(SceneSpec("r", "highway", 0, 6, "none"))
+    static = [a for a in log.keyframes[0].agents if a.cls in ("traffic_cone", "barrier")]
+    assert log.info["roadside_objects"] == len(static) > 0
+    lanes = [Polygon(p) for p in log.lane_surfaces]
+    for agent in static:
+        assert not any(lane.buffer(0.4).contains(Point(agent.center[:2])) for lane in lanes)
+        assert min(lane.distance(Point(agent.center[:2])) for lane in lanes) < 3.0  # but beside the road
+    # Traffic passes them at speed.
+    assert min(k.ego.can_bus[0] for k in log.keyframes) > 15.0
 
 
 @pytest.mark.parametrize(
