@@ -1,0 +1,131 @@
+"""Streaming training: the schedule, the weight-decay groups, memory resets at scene starts, a
+short run of the ``test`` model with its run folder, resuming mid-epoch, and the command line."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import math
+
+import pytest
+import torch
+
+from drivemamba.data.generate import GenerateOptions, generate
+from drivemamba.model.config import DriveMambaConfig
+from drivemamba.model.drivemamba import DriveMamba
+from drivemamba.train import commands
+from drivemamba.train.losses import TERMS
+from drivemamba.train.trainer import (
+    Trainer,
+    TrainOptions,
+    learning_rate,
+    load_model,
+    parameter_groups,
+    read_log,
+    reset_streams,
+    train,
+)
+
+CFG = DriveMambaConfig.variant("test")
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    """Two scenes of three frames at the test model's image size (3 steps of 2 streams)."""
+    out = tmp_path_factory.mktemp("drive")
+    options = GenerateOptions(seed=3, num_keyframes=3, width=CFG.image_width, height=CFG.image_height)
+    generate(out, 2, options)
+    return out
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # deterministic, and fair to a busy machine
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_the_schedule_warms_up_then_decays_by_cosine():
+    lrs = [learning_rate(s, 100, 2e-4, warmup_steps=10, min_ratio=1e-3) for s in range(101)]
+    assert lrs[0] == pytest.approx(2e-5) and lrs[9] == pytest.approx(2e-4)
+    assert lrs[10] == pytest.approx(2e-4) and lrs[100] == pytest.approx(2e-7)
+    assert lrs[55] == pytest.approx(2e-4 * (1e-3 + (1 - 1e-3) * 0.5), rel=1e-6)
+    assert all(a >= b for a, b in itertools.pairwise(lrs[10:]))
+    assert learning_rate(0, 10, 1.0) == pytest.approx(1.0)
+
+
+def test_weight_decay_spares_biases_norms_and_flagged_parameters():
+    torch.manual_seed(0)
+    model = DriveMamba(CFG)
+    decay, no_decay = parameter_groups(model, 0.01)
+    assert decay["weight_decay"] == 0.01 and no_decay["weight_decay"] == 0.0
+    spared = {id(p) for p in no_decay["params"]}
+    names = dict(model.named_parameters())
+    for name, param in names.items():
+        flagged = getattr(param, "_no_weight_decay", False)
+        if flagged or name.endswith(".bias") or ("norm" in name and param.ndim == 1):
+            assert id(param) in spared, name
+    assert any(name.endswith("A_log") for name in names)
+    assert id(names["blocks.0.heads.det_reg.1.weight"]) not in spared
+    assert len(decay["params"]) + len(no_decay["params"]) == len(names)
+
+
+def test_streams_reset_at_scene_starts_and_the_rest_is_detached():
+    torch.manual_seed(0)
+    model = DriveMamba(CFG)
+    initial = model.initial_state(3)
+    weight = torch.tensor(2.0, requires_grad=True)  # a carried state still tied to a graph
+    carried = {k: v * weight if v.dtype.is_floating_point else ~v for k, v in initial.items() if k != "memory_pose"}
+    carried["memory_pose"] = initial["memory_pose"] + weight
+    out = reset_streams(carried, initial, torch.tensor([False, True, False]))
+    assert out["memory_valid"][1].sum() == 0 and out["memory_valid"][[0, 2]].all()
+    assert torch.equal(out["memory_pose"][1], torch.eye(4).expand_as(out["memory_pose"][1]))
+    assert torch.equal(out["memory_pose"][0], initial["memory_pose"][0] + 2)
+    assert not any(v.requires_grad for v in out.values())
+
+
+def test_a_short_run_writes_its_folder_and_resuming_continues_the_same_curve(folder, tmp_path):
+    options = dict(data=str(folder), epochs=1, batch_size=2, progress=False)
+    whole = train(CFG, TrainOptions(out=str(tmp_path / "whole"), **options))
+    rows = read_log(whole / "log.csv")
+    assert [r["step"] for r in rows] == [1, 2, 3]
+    assert all(math.isfinite(r["loss"]) and r["frames_per_s"] > 0 for r in rows)
+    assert rows[0]["lr"] == pytest.approx(2e-4)
+    assert set(TERMS) <= set(rows[0])
+    for name in ("config.json", "model.safetensors", "trainer_state.pt", "loss.png"):
+        assert (whole / name).exists(), name
+    assert json.loads((whole / "config.json").read_text())["model"]["name"] == "test"
+    model = load_model(whole)
+    assert not model.training and model.cfg.name == "test"
+
+    # interrupted after step 1 (mid-epoch, memory carried), then resumed to the end
+    split = tmp_path / "split"
+    train(CFG, TrainOptions(out=str(split), max_steps=1, **options))
+    with pytest.raises(FileExistsError):
+        Trainer(CFG, TrainOptions(out=str(split), **options))
+    trainer = Trainer(CFG, TrainOptions(out=str(split), **options), resume=True)
+    assert trainer.step == 1 and trainer.state["memory_valid"].any()
+    trainer.run()
+    resumed = read_log(split / "log.csv")
+    assert [r["step"] for r in resumed] == [1, 2, 3]
+    for a, b in zip(rows, resumed, strict=True):
+        assert b["loss"] == pytest.approx(a["loss"], rel=1e-4), (a["step"], a["loss"], b["loss"])
+        assert b["lr"] == pytest.approx(a["lr"])
+    trained, again = load_model(whole).state_dict(), load_model(split).state_dict()
+    assert all(torch.allclose(trained[k].float(), again[k].float(), atol=1e-5) for k in trained)
+
+
+def test_the_command_line_trains(folder, tmp_path, capsys):
+    parser = argparse.ArgumentParser(prog="drivemamba")
+    commands.register(parser.add_subparsers())
+    run = tmp_path / "cli"
+    args = parser.parse_args(
+        ["train", "--config", "test", "--data", str(folder), "--out", str(run), "--max-steps", "1", "--no-progress"]
+    )
+    assert args.func(args) == 0
+    with open(run / "log.csv", newline="") as f:
+        assert len(list(csv.DictReader(f))) == 1
+    assert str(run) in capsys.readouterr().out

@@ -1,0 +1,378 @@
+"""Streaming training of DriveMamba over a drive-log folder.
+
+This module owns the training loop, its optimiser and schedule, and the run folder. Training
+is streaming (StreamPETR): ``StreamBatchSampler`` deals the scenes out to B streams and batch t
+holds frame t of every stream, so the memory state is carried from one batch to the next
+(detached: the gradient stops at frame boundaries) and reset, row by row, at scene starts.
+
+- Optimiser: AdamW, lr 2e-4, weight decay 0.01 except for biases, norm weights (every
+  parameter of one dimension) and parameters flagged ``_no_weight_decay`` (Mamba's A_log, D);
+  a linear warm-up, then a cosine decay to ``min_lr_ratio`` of the peak; gradient clipping.
+- The run folder (``--out RUN``):
+
+  - ``config.json``: the model config (``DriveMambaConfig.to_dict``) and the training options;
+  - ``model.safetensors``: the weights (``load_model(RUN)`` gives the model back);
+  - ``trainer_state.pt``: optimiser, step, RNG and memory state, for ``--resume``;
+  - ``log.csv``: one row per step (step, epoch, lr, loss, each term, gradient norm, frames/s);
+  - ``loss.png``: the loss curve, redrawn at each checkpoint.
+
+Resuming restores the weights, the optimiser, the step and the memory state, and skips the
+batches of the epoch already done, so that it continues the curve of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from drivemamba.model.config import VARIANTS, DriveMambaConfig
+from drivemamba.model.drivemamba import DriveMamba
+from drivemamba.train.losses import TERMS, DriveMambaLoss
+
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+STATE_FILE = "trainer_state.pt"
+LOG_FILE = "log.csv"
+PLOT_FILE = "loss.png"
+LOG_COLUMNS = ("step", "epoch", "lr", "loss", *TERMS, "grad_norm", "frames_per_s", "elapsed_s")
+
+
+@dataclass
+class TrainOptions:
+    """Everything that decides a training run besides the model config."""
+
+    data: str
+    out: str
+    epochs: int = 1
+    batch_size: int = 2  # parallel streams
+    lr: float = 2e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 0
+    min_lr_ratio: float = 1e-3
+    grad_clip: float = 35.0  # max gradient norm (StreamPETR's, VAD's)
+    seed: int = 0
+    split: str | None = "synth_train"  # None: every scene
+    max_steps: int | None = None  # stop after this many steps in all (the schedule still spans the epochs)
+    save_every: int = 0  # steps between checkpoints besides each epoch's end (0: none)
+    workers: int = 0
+    device: str = "auto"
+    progress: bool = True
+
+
+# --- pieces of the loop --------------------------------------------------------------------
+
+
+def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
+    """AdamW groups: weight decay for matrices and kernels; none for biases, norm weights (any
+    one-dimensional parameter) and parameters flagged ``_no_weight_decay``."""
+    decay, no_decay = [], []
+    for name, param in model.named_parameters():
+        if not param.requires_grad:
+            continue
+        if getattr(param, "_no_weight_decay", False) or param.ndim <= 1 or name.endswith(".bias"):
+            no_decay.append(param)
+        else:
+            decay.append(param)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def learning_rate(step: int, total_steps: int, peak: float, warmup_steps: int = 0, min_ratio: float = 1e-3) -> float:
+    """The learning rate of ``step`` (0-based): linear warm-up, then cosine decay to
+    ``min_ratio * peak`` at ``total_steps``."""
+    if warmup_steps and step < warmup_steps:
+        return peak * (step + 1) / warmup_steps
+    progress = min(max(step - warmup_steps, 0) / max(total_steps - warmup_steps, 1), 1.0)
+    return peak * (min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def reset_streams(state: dict[str, Tensor], initial: dict[str, Tensor], first: Tensor) -> dict[str, Tensor]:
+    """The state with the rows where ``first`` [B] is True replaced by the initial (empty) state,
+    every row detached from the previous frame's graph."""
+    out = {}
+    for name, value in state.items():
+        mask = first.view(-1, *([1] * (value.dim() - 1))).to(value.device)
+        out[name] = torch.where(mask, initial[name], value.detach())
+    return out
+
+
+def resolve_config(name_or_path: str) -> DriveMambaConfig:
+    """A variant name (``test``, ``nano``, ...) or a config JSON file."""
+    if name_or_path in VARIANTS:
+        return DriveMambaConfig.variant(name_or_path)
+    path = Path(name_or_path)
+    if path.is_file():
+        values = json.loads(path.read_text())
+        return DriveMambaConfig.from_dict(values.get("model", values))
+    raise ValueError(f"--config must be one of {', '.join(VARIANTS)} or a config JSON file, got {name_or_path!r}")
+
+
+def load_model(run: str | os.PathLike, device: str = "cpu") -> DriveMamba:
+    """The model of a run folder (its config.json and model.safetensors), in eval mode."""
+    from safetensors.torch import load_file
+
+    run = Path(run)
+    cfg = resolve_config(str(run / CONFIG_FILE))
+    model = DriveMamba(cfg)
+    model.load_state_dict(load_file(str(run / WEIGHTS_FILE), device=device))
+    return model.to(device).eval()
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _to(frame: dict[str, Tensor], device: torch.device) -> dict[str, Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in frame.items()}
+
+
+def _write_atomic(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+# --- the trainer ---------------------------------------------------------------------------
+
+
+class Trainer:
+    """One training run: ``Trainer(cfg, options).run()``; ``resume=True`` continues the run
+    folder's last checkpoint."""
+
+    def __init__(self, cfg: DriveMambaConfig, options: TrainOptions, resume: bool = False) -> None:
+        from drivemamba.data.dataset import DriveLogDataset, StreamBatchSampler
+
+        self.options = options
+        self.out = Path(options.out)
+        has_checkpoint = (self.out / STATE_FILE).exists()
+        if resume and has_checkpoint:
+            # The run's own model and data order; the length, checkpoints and machinery may change.
+            saved = json.loads((self.out / CONFIG_FILE).read_text())
+            cfg = DriveMambaConfig.from_dict(saved["model"])
+            keep = {"data", "out", "epochs", "max_steps", "save_every", "workers", "device", "progress"}
+            options = options_from_dict(saved["train"] | {k: getattr(options, k) for k in keep})
+            self.options = options
+        elif has_checkpoint:
+            raise FileExistsError(f"{self.out} holds a run already: pass --resume to continue it, or another --out")
+        self.cfg = cfg
+        self.device = _device(options.device)
+        torch.manual_seed(options.seed)
+        self.model = DriveMamba(cfg).to(self.device).train()
+        self.loss_fn = DriveMambaLoss(cfg)
+        self.optimizer = torch.optim.AdamW(
+            parameter_groups(self.model, options.weight_decay), lr=options.lr, weight_decay=options.weight_decay
+        )
+        self.dataset = DriveLogDataset(
+            options.data,
+            split=options.split,
+            width=cfg.image_width,
+            height=cfg.image_height,
+            cameras=cfg.cameras,
+            load_depth=True,
+        )
+        self._sampler = lambda epoch: StreamBatchSampler(self.dataset, options.batch_size, seed=options.seed + epoch)
+        self.steps_per_epoch = len(self._sampler(0))
+        if self.steps_per_epoch == 0:
+            raise ValueError(f"{options.data} has no frames for {options.batch_size} streams in split {options.split}")
+        self.total_steps = options.epochs * self.steps_per_epoch  # the schedule's length
+        self.stop_step = self.total_steps if options.max_steps is None else min(self.total_steps, options.max_steps)
+        self.step = 0
+        self.state = self.model.initial_state(options.batch_size, self.device)
+        if resume and has_checkpoint:
+            self._load()
+
+    # checkpoints
+
+    def save(self) -> None:
+        """Write the weights, config, trainer state and loss curve of the current step."""
+        from safetensors.torch import save_file
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        config = {"model": self.cfg.to_dict(), "train": asdict(self.options)}
+        _write_atomic(self.out / CONFIG_FILE, lambda p: p.write_text(json.dumps(config, indent=2)))
+        weights = {k: v.detach().contiguous().cpu() for k, v in self.model.state_dict().items()}
+        _write_atomic(self.out / WEIGHTS_FILE, lambda p: save_file(weights, str(p), metadata={"step": str(self.step)}))
+        trainer_state = {
+            "step": self.step,
+            "optimizer": self.optimizer.state_dict(),
+            "memory": {k: v.cpu() for k, v in self.state.items()},
+            "torch_rng": torch.get_rng_state(),
+        }
+        _write_atomic(self.out / STATE_FILE, lambda p: torch.save(trainer_state, p))
+        plot_loss_curve(self.out / LOG_FILE, self.out / PLOT_FILE)
+
+    def _load(self) -> None:
+        from safetensors.torch import load_file
+
+        self.model.load_state_dict(load_file(str(self.out / WEIGHTS_FILE), device=str(self.device)))
+        trainer_state = torch.load(self.out / STATE_FILE, map_location=self.device, weights_only=False)
+        self.step = int(trainer_state["step"])
+        self.optimizer.load_state_dict(trainer_state["optimizer"])
+        self.state = {k: v.to(self.device) for k, v in trainer_state["memory"].items()}
+        torch.set_rng_state(trainer_state["torch_rng"])
+        _truncate_log(self.out / LOG_FILE, self.step)
+
+    # the loop
+
+    def batches(self) -> Iterable[tuple[int, dict]]:
+        """(epoch, batch) from the current step on."""
+        from torch.utils.data import DataLoader
+
+        from drivemamba.data.dataset import collate_frames
+
+        epoch, offset = divmod(self.step, self.steps_per_epoch)
+        while self.step < self.stop_step:
+            order = list(self._sampler(epoch))[offset:]
+            loader = DataLoader(
+                self.dataset,
+                batch_sampler=order,
+                collate_fn=collate_frames,
+                num_workers=self.options.workers,
+                persistent_workers=False,
+            )
+            for batch in loader:
+                if self.step >= self.stop_step:
+                    return
+                yield epoch, batch
+            epoch, offset = epoch + 1, 0
+
+    def train_step(self, batch: dict) -> tuple[Tensor, dict[str, Tensor], float]:
+        """One optimiser step on one batch of stream frames: (loss, terms, gradient norm)."""
+        options = self.options
+        first = torch.tensor([m["first_in_scene"] for m in batch["meta"]])
+        initial = self.model.initial_state(len(first), self.device)
+        state = reset_streams(self.state, initial, first)
+        lr = learning_rate(self.step, self.total_steps, options.lr, options.warmup_steps, options.min_lr_ratio)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        outputs, new_state = self.model(_to(batch["frame"], self.device), state)
+        total, terms = self.loss_fn(outputs, batch["targets"])
+        self.optimizer.zero_grad(set_to_none=True)
+        if torch.isfinite(total):
+            total.backward()
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), options.grad_clip))
+            if math.isfinite(grad_norm):
+                self.optimizer.step()
+        else:
+            grad_norm = math.nan
+        self.state = {k: v.detach() for k, v in new_state.items()}
+        self.step += 1
+        return total.detach(), terms, grad_norm
+
+    def run(self) -> Path:
+        """Train to the end of the last epoch (or to ``max_steps``, with a checkpoint there, from
+        which ``--resume`` continues the same schedule); returns the run folder."""
+        from tqdm import tqdm
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.step == 0:
+            self.save()  # the config and initial weights, so that the folder is a run from the start
+        start = time.perf_counter()
+        bar = tqdm(total=self.stop_step, initial=self.step, disable=not self.options.progress, unit="step")
+        with open(self.out / LOG_FILE, "a", newline="") as log_file:
+            log = csv.writer(log_file)
+            if log_file.tell() == 0:
+                log.writerow(LOG_COLUMNS)
+            tick = time.perf_counter()
+            for epoch, batch in self.batches():
+                total, terms, grad_norm = self.train_step(batch)
+                now = time.perf_counter()
+                frames_per_s, tick = len(batch["meta"]) / (now - tick), now  # loading included
+                lr = self.optimizer.param_groups[0]["lr"]
+                log.writerow(
+                    [self.step, epoch, f"{lr:.6g}", f"{float(total):.6g}"]
+                    + [f"{float(terms[name]):.6g}" for name in TERMS]
+                    + [f"{grad_norm:.6g}", f"{frames_per_s:.3f}", f"{time.perf_counter() - start:.2f}"]
+                )
+                log_file.flush()
+                bar.set_postfix(
+                    loss=f"{float(total):.3f}",
+                    det=f"{float(terms['det_cls'] + terms['det_box']):.2f}",
+                    map=f"{float(terms['map_cls'] + terms['map_pts']):.2f}",
+                    plan=f"{float(terms['plan_reg']):.2f}",
+                    fps=f"{frames_per_s:.2f}",
+                )
+                bar.update(1)
+                end_of_epoch = self.step % self.steps_per_epoch == 0
+                every = self.options.save_every and self.step % self.options.save_every == 0
+                if end_of_epoch or every or self.step == self.stop_step:
+                    log_file.flush()
+                    self.save()
+        bar.close()
+        return self.out
+
+
+def train(cfg: DriveMambaConfig, options: TrainOptions, resume: bool = False) -> Path:
+    """Run (or resume) a training run; returns the run folder."""
+    return Trainer(cfg, options, resume=resume).run()
+
+
+# --- the log -------------------------------------------------------------------------------
+
+
+def read_log(path: str | os.PathLike) -> list[dict[str, float]]:
+    """The rows of a run's log.csv as numbers."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop the log rows past ``step`` (written after the checkpoint that a resume starts from)."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    kept = [rows[0]] + [r for r in rows[1:] if r and int(float(r[0])) <= step]
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerows(kept)
+
+
+def plot_loss_curve(log: Path, out: Path) -> None:
+    """The loss (and each task's share) against the step, as a PNG; nothing without a log."""
+    rows = read_log(log)
+    if not rows:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [r["step"] for r in rows]
+    groups = {
+        "total": ("loss",),
+        "detection": ("det_cls", "det_box"),
+        "map": ("map_cls", "map_pts"),
+        "depth": ("depth",),
+        "motion": ("motion_reg", "motion_cls"),
+        "planning": ("plan_reg", "plan_collision", "plan_boundary", "plan_direction"),
+    }
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    for label, names in groups.items():
+        ax.plot(steps, [sum(r[n] for n in names) for r in rows], label=label, linewidth=1.5 if label == "total" else 1)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss (weighted, summed over blocks)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _write_atomic(out, lambda p: fig.savefig(p, format="png"))
+    plt.close(fig)
+
+
+def options_from_dict(values: dict) -> TrainOptions:
+    """TrainOptions from a dict (a run's config.json "train"), ignoring unknown keys."""
+    names = {f.name for f in fields(TrainOptions)}
+    return TrainOptions(**{k: v for k, v in values.items() if k in names})
