@@ -114,7 +114,7 @@ def _argsort_keys(primary: Tensor, valid: Tensor | None) -> Tensor:
     index = torch.arange(length, device=primary.device, dtype=torch.int64).expand(batch, length)
     if valid is not None:  # a branch on the argument, not on data: fine for tracing
         primary = torch.where(valid, primary, torch.zeros_like(primary))
-        last = primary.amax() + 1  # one bound for the whole batch: keys only need to be ordered
+        last = primary.amax(dim=1).amax(dim=0) + 1  # one bound for the whole batch: keys only need to be ordered
         primary = torch.where(valid, primary, last.expand_as(primary))
     # unique keys: equal primaries are ordered by the original index, with no need for stability
     key = primary * length + index
@@ -292,7 +292,7 @@ def temporal_first(
     frame = frame.long().clamp(min=0)
     if valid is not None:
         frame = torch.where(valid, frame, torch.zeros_like(frame))  # garbage frames must not set the bound
-    n_frames = frame.amax() + 1  # a tensor: the bound comes from the data, no static T needed
+    n_frames = frame.amax(dim=1).amax(dim=0) + 1  # a tensor: the bound comes from the data, no static T needed
     return _argsort_keys(cell * n_frames + frame, valid)
 
 

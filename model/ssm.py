@@ -106,8 +106,9 @@ def _linear_recurrence(a: Tensor, b: Tensor, chunk: int) -> Tensor:
     n_chunks = -(-length // chunk)
     pad = n_chunks * chunk - length
     if pad:  # padded steps come after the real ones, so they change none of them
-        a = F.pad(a, (0, 0, 0, pad), value=1.0)
-        b = F.pad(b, (0, 0, 0, pad), value=0.0)
+        # (torch.cat rather than F.pad: the ONNX exporter mistranslates this pad of a 4-D tensor)
+        a = torch.cat([a, torch.ones_like(a[..., :pad, :])], dim=-2)
+        b = torch.cat([b, torch.zeros_like(b[..., :pad, :])], dim=-2)
     lead = a.shape[:-2]
     a = a.reshape(*lead, n_chunks, chunk, a.shape[-1])
     b = b.reshape(*lead, n_chunks, chunk, b.shape[-1])
@@ -127,7 +128,7 @@ def _linear_recurrence(a: Tensor, b: Tensor, chunk: int) -> Tensor:
 
     # States at the chunk ends, carried across chunks: the same recurrence one level up.
     ends = _linear_recurrence(decay_t[..., -1, :], local_t[..., -1, :], chunk)  # [..., n_chunks, N]
-    carry_in = F.pad(ends[..., :-1, :], (0, 0, 1, 0))  # the state entering each chunk
+    carry_in = torch.cat([torch.zeros_like(ends[..., :1, :]), ends[..., :-1, :]], dim=-2)  # entering each chunk
     states = local_t + decay_t * carry_in.unsqueeze(-2)
     return states.reshape(*lead, n_chunks * chunk, states.shape[-1])[..., :length, :]
 

@@ -1,0 +1,48 @@
+"""Checkpoints: a run folder holding ``model.safetensors`` (the weights) and ``config.json``.
+
+``save_checkpoint(model, folder)`` and ``load_checkpoint(folder)`` are the one format that
+training writes and that export, evaluation and serving read.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from safetensors.torch import load_file, save_file
+
+from drivemamba.model.config import DriveMambaConfig
+from drivemamba.model.drivemamba import DriveMamba
+
+WEIGHTS = "model.safetensors"
+CONFIG = "config.json"
+
+
+def save_checkpoint(model: DriveMamba, folder: str | Path, extra: dict | None = None) -> Path:
+    """Write the model's weights and config into ``folder`` (created if needed)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = {name: t.detach().contiguous().cpu() for name, t in model.state_dict().items()}
+    save_file(tensors, folder / WEIGHTS, metadata={"format": "pt", **{k: str(v) for k, v in (extra or {}).items()}})
+    (folder / CONFIG).write_text(model.cfg.to_json())
+    return folder
+
+
+def load_config(folder: str | Path) -> DriveMambaConfig:
+    return DriveMambaConfig.from_dict(json.loads((Path(folder) / CONFIG).read_text()))
+
+
+def load_checkpoint(folder: str | Path, **overrides) -> DriveMamba:
+    """The model saved in ``folder``, in eval mode; ``overrides`` change config fields that do
+    not affect the weights (for example ``scan_backend``)."""
+    folder = Path(folder)
+    if not (folder / WEIGHTS).is_file() or not (folder / CONFIG).is_file():
+        raise FileNotFoundError(f"{folder} is not a checkpoint: it needs {WEIGHTS} and {CONFIG}")
+    cfg = load_config(folder)
+    for name, value in overrides.items():
+        setattr(cfg, name, value)
+    model = DriveMamba(cfg)  # on the CPU: its non-persistent buffers (pixel grids, ...) are built here
+    missing, unexpected = model.load_state_dict(load_file(folder / WEIGHTS), strict=False)
+    if missing or unexpected:
+        raise ValueError(f"checkpoint {folder} does not fit its config: missing {missing}, unexpected {unexpected}")
+    return model.eval()
