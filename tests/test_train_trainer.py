@@ -129,3 +129,56 @@ def test_the_command_line_trains(folder, tmp_path, capsys):
     with open(run / "log.csv", newline="") as f:
         assert len(list(csv.DictReader(f))) == 1
     assert str(run) in capsys.readouterr().out
+
+
+DDP_SCRIPT = """
+import sys
+import torch
+torch.set_num_threads(1)
+from drivemamba.model.config import DriveMambaConfig
+from drivemamba.train.trainer import TrainOptions, train
+data, out, steps, resume = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4] == "resume"
+options = TrainOptions(data=data, out=out, batch_size=1, max_steps=steps, progress=False)
+train(DriveMambaConfig.variant("test"), options, resume=resume)
+"""
+
+
+@pytest.mark.slow
+def test_two_processes_train_through_torchrun_and_resume(folder, tmp_path):
+    import subprocess
+    import sys
+
+    script = tmp_path / "ddp.py"
+    script.write_text(DDP_SCRIPT)
+    run = tmp_path / "ddp"
+
+    def torchrun(steps: int, mode: str) -> None:
+        command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+        done = subprocess.run(
+            [*command, str(script), str(folder), str(run), str(steps), mode], capture_output=True, text=True
+        )
+        assert done.returncode == 0, done.stderr[-3000:]
+
+    torchrun(1, "new")
+    torchrun(3, "resume")
+    rows = read_log(run / "log.csv")
+    assert [r["step"] for r in rows] == [1, 2, 3] and all(math.isfinite(r["loss"]) for r in rows)
+    assert json.loads((run / "config.json").read_text())["train"]["processes"] == 2
+    memory = torch.load(run / "trainer_state.pt", weights_only=False)["memory"]
+    assert memory["memory_valid"].shape[0] == 2  # both processes' streams
+
+
+@pytest.mark.slow
+def test_the_test_model_overfits_one_scene(tmp_path):
+    drive = tmp_path / "one"
+    options = GenerateOptions(
+        seed=5, num_keyframes=8, width=CFG.image_width, height=CFG.image_height, scenarios=("highway",)
+    )
+    generate(drive, 1, options)
+    run = train(
+        CFG, TrainOptions(data=str(drive), out=str(tmp_path / "run"), epochs=30, batch_size=1, lr=1e-3, progress=False)
+    )
+    losses = [r["loss"] for r in read_log(run / "log.csv")]
+    assert len(losses) == 240
+    first, last = sum(losses[:8]) / 8, sum(losses[-8:]) / 8  # one pass over the scene each
+    assert last < first / 10, (first, last)

@@ -147,12 +147,15 @@ def _write_atomic(path: Path, write) -> None:
 
 class Trainer:
     """One training run: ``Trainer(cfg, options).run()``; ``resume=True`` continues the run
-    folder's last checkpoint."""
+    folder's last checkpoint.
+
+    Under torchrun (``WORLD_SIZE`` > 1) each process trains ``batch_size`` of the
+    ``batch_size x world size`` streams through DistributedDataParallel (gloo on CPU, nccl on
+    GPUs); process 0 writes the run folder, the memory of every stream gathered into it."""
 
     def __init__(self, cfg: DriveMambaConfig, options: TrainOptions, resume: bool = False) -> None:
         from drivemamba.data.dataset import DriveLogDataset, StreamBatchSampler
 
-        self.options = options
         self.out = Path(options.out)
         has_checkpoint = (self.out / STATE_FILE).exists()
         if resume and has_checkpoint:
@@ -161,13 +164,21 @@ class Trainer:
             cfg = DriveMambaConfig.from_dict(saved["model"])
             keep = {"data", "out", "epochs", "max_steps", "save_every", "workers", "device", "progress"}
             options = options_from_dict(saved["train"] | {k: getattr(options, k) for k in keep})
-            self.options = options
         elif has_checkpoint:
             raise FileExistsError(f"{self.out} holds a run already: pass --resume to continue it, or another --out")
-        self.cfg = cfg
+        self.cfg, self.options = cfg, options
         self.device = _device(options.device)
+        self.rank, self.world = _start_distributed(self.device)
+        if self.device.type == "cuda" and self.world > 1:
+            self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
         torch.manual_seed(options.seed)
         self.model = DriveMamba(cfg).to(self.device).train()
+        self.net: nn.Module = self.model
+        if self.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            # A frame without, say, map ground truth leaves the map heads out of the graph.
+            self.net = DistributedDataParallel(self.model, find_unused_parameters=True)
         self.loss_fn = DriveMambaLoss(cfg)
         self.optimizer = torch.optim.AdamW(
             parameter_groups(self.model, options.weight_decay), lr=options.lr, weight_decay=options.weight_decay
@@ -180,10 +191,11 @@ class Trainer:
             cameras=cfg.cameras,
             load_depth=True,
         )
-        self._sampler = lambda epoch: StreamBatchSampler(self.dataset, options.batch_size, seed=options.seed + epoch)
+        streams = options.batch_size * self.world
+        self._sampler = lambda epoch: StreamBatchSampler(self.dataset, streams, seed=options.seed + epoch)
         self.steps_per_epoch = len(self._sampler(0))
         if self.steps_per_epoch == 0:
-            raise ValueError(f"{options.data} has no frames for {options.batch_size} streams in split {options.split}")
+            raise ValueError(f"{options.data} has no frames for {streams} streams in split {options.split}")
         self.total_steps = options.epochs * self.steps_per_epoch  # the schedule's length
         self.stop_step = self.total_steps if options.max_steps is None else min(self.total_steps, options.max_steps)
         self.step = 0
@@ -191,21 +203,31 @@ class Trainer:
         if resume and has_checkpoint:
             self._load()
 
+    @property
+    def _rows(self) -> slice:
+        """This process's streams within a batch of every process's."""
+        b = self.options.batch_size
+        return slice(self.rank * b, (self.rank + 1) * b)
+
     # checkpoints
 
     def save(self) -> None:
-        """Write the weights, config, trainer state and loss curve of the current step."""
+        """Write the weights, config, trainer state and loss curve of the current step (process 0;
+        every process takes part in gathering the memory)."""
         from safetensors.torch import save_file
 
+        memory = {k: _gather_rows(v, self.world).cpu() for k, v in self.state.items()}
+        if self.rank != 0:
+            return
         self.out.mkdir(parents=True, exist_ok=True)
-        config = {"model": self.cfg.to_dict(), "train": asdict(self.options)}
+        config = {"model": self.cfg.to_dict(), "train": asdict(self.options) | {"processes": self.world}}
         _write_atomic(self.out / CONFIG_FILE, lambda p: p.write_text(json.dumps(config, indent=2)))
         weights = {k: v.detach().contiguous().cpu() for k, v in self.model.state_dict().items()}
         _write_atomic(self.out / WEIGHTS_FILE, lambda p: save_file(weights, str(p), metadata={"step": str(self.step)}))
         trainer_state = {
             "step": self.step,
             "optimizer": self.optimizer.state_dict(),
-            "memory": {k: v.cpu() for k, v in self.state.items()},
+            "memory": memory,
             "torch_rng": torch.get_rng_state(),
         }
         _write_atomic(self.out / STATE_FILE, lambda p: torch.save(trainer_state, p))
@@ -218,27 +240,31 @@ class Trainer:
         trainer_state = torch.load(self.out / STATE_FILE, map_location=self.device, weights_only=False)
         self.step = int(trainer_state["step"])
         self.optimizer.load_state_dict(trainer_state["optimizer"])
-        self.state = {k: v.to(self.device) for k, v in trainer_state["memory"].items()}
+        memory = trainer_state["memory"]
+        streams = self.options.batch_size * self.world
+        if memory["memory_valid"].shape[0] != streams:
+            raise ValueError(
+                f"{self.out} was trained with {memory['memory_valid'].shape[0]} streams, not {streams}: "
+                "resume with the same --batch-size and number of processes"
+            )
+        self.state = {k: v[self._rows].to(self.device) for k, v in memory.items()}
         torch.set_rng_state(trainer_state["torch_rng"])
-        _truncate_log(self.out / LOG_FILE, self.step)
+        if self.rank == 0:
+            _truncate_log(self.out / LOG_FILE, self.step)
 
     # the loop
 
     def batches(self) -> Iterable[tuple[int, dict]]:
-        """(epoch, batch) from the current step on."""
+        """(epoch, this process's part of the batch) from the current step on."""
         from torch.utils.data import DataLoader
 
         from drivemamba.data.dataset import collate_frames
 
         epoch, offset = divmod(self.step, self.steps_per_epoch)
         while self.step < self.stop_step:
-            order = list(self._sampler(epoch))[offset:]
+            order = [indices[self._rows] for indices in self._sampler(epoch)][offset:]
             loader = DataLoader(
-                self.dataset,
-                batch_sampler=order,
-                collate_fn=collate_frames,
-                num_workers=self.options.workers,
-                persistent_workers=False,
+                self.dataset, batch_sampler=order, collate_fn=collate_frames, num_workers=self.options.workers
             )
             for batch in loader:
                 if self.step >= self.stop_step:
@@ -247,7 +273,8 @@ class Trainer:
             epoch, offset = epoch + 1, 0
 
     def train_step(self, batch: dict) -> tuple[Tensor, dict[str, Tensor], float]:
-        """One optimiser step on one batch of stream frames: (loss, terms, gradient norm)."""
+        """One optimiser step on one batch of stream frames: (loss, terms, gradient norm); under
+        torchrun the loss and terms are the mean over the processes."""
         options = self.options
         first = torch.tensor([m["first_in_scene"] for m in batch["meta"]])
         initial = self.model.initial_state(len(first), self.device)
@@ -255,46 +282,61 @@ class Trainer:
         lr = learning_rate(self.step, self.total_steps, options.lr, options.warmup_steps, options.min_lr_ratio)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        outputs, new_state = self.model(_to(batch["frame"], self.device), state)
+        outputs, new_state = self.net(_to(batch["frame"], self.device), state)
         total, terms = self.loss_fn(outputs, batch["targets"])
         self.optimizer.zero_grad(set_to_none=True)
-        if torch.isfinite(total):
-            total.backward()
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), options.grad_clip))
-            if math.isfinite(grad_norm):
-                self.optimizer.step()
-        else:
-            grad_norm = math.nan
+        # A non-finite loss or gradient skips the update (the same on every process: DDP
+        # averages the gradients, so a NaN anywhere reaches every process's norm).
+        total.backward()
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), options.grad_clip))
+        if math.isfinite(grad_norm):
+            self.optimizer.step()
         self.state = {k: v.detach() for k, v in new_state.items()}
         self.step += 1
-        return total.detach(), terms, grad_norm
+        report = torch.stack([total.detach(), *(terms[name] for name in TERMS)])
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.all_reduce(report)
+            report /= self.world
+        return report[0], dict(zip(TERMS, report[1:], strict=True)), grad_norm
 
     def run(self) -> Path:
         """Train to the end of the last epoch (or to ``max_steps``, with a checkpoint there, from
         which ``--resume`` continues the same schedule); returns the run folder."""
+        try:
+            self._run()
+        finally:
+            _stop_distributed()
+        return self.out
+
+    def _run(self) -> None:
         from tqdm import tqdm
 
-        self.out.mkdir(parents=True, exist_ok=True)
+        main = self.rank == 0
         if self.step == 0:
             self.save()  # the config and initial weights, so that the folder is a run from the start
         start = time.perf_counter()
-        bar = tqdm(total=self.stop_step, initial=self.step, disable=not self.options.progress, unit="step")
-        with open(self.out / LOG_FILE, "a", newline="") as log_file:
-            log = csv.writer(log_file)
-            if log_file.tell() == 0:
+        bar = tqdm(total=self.stop_step, initial=self.step, disable=not (self.options.progress and main), unit="step")
+        log_file = open(self.out / LOG_FILE, "a", newline="") if main else None
+        try:
+            log = csv.writer(log_file) if log_file else None
+            if log_file and log_file.tell() == 0:
                 log.writerow(LOG_COLUMNS)
             tick = time.perf_counter()
             for epoch, batch in self.batches():
                 total, terms, grad_norm = self.train_step(batch)
                 now = time.perf_counter()
-                frames_per_s, tick = len(batch["meta"]) / (now - tick), now  # loading included
-                lr = self.optimizer.param_groups[0]["lr"]
-                log.writerow(
-                    [self.step, epoch, f"{lr:.6g}", f"{float(total):.6g}"]
-                    + [f"{float(terms[name]):.6g}" for name in TERMS]
-                    + [f"{grad_norm:.6g}", f"{frames_per_s:.3f}", f"{time.perf_counter() - start:.2f}"]
-                )
-                log_file.flush()
+                frames_per_s = len(batch["meta"]) * self.world / (now - tick)  # loading included
+                tick = now
+                if log:
+                    lr = self.optimizer.param_groups[0]["lr"]
+                    log.writerow(
+                        [self.step, epoch, f"{lr:.6g}", f"{float(total):.6g}"]
+                        + [f"{float(terms[name]):.6g}" for name in TERMS]
+                        + [f"{grad_norm:.6g}", f"{frames_per_s:.3f}", f"{time.perf_counter() - start:.2f}"]
+                    )
+                    log_file.flush()
                 bar.set_postfix(
                     loss=f"{float(total):.3f}",
                     det=f"{float(terms['det_cls'] + terms['det_box']):.2f}",
@@ -306,10 +348,42 @@ class Trainer:
                 end_of_epoch = self.step % self.steps_per_epoch == 0
                 every = self.options.save_every and self.step % self.options.save_every == 0
                 if end_of_epoch or every or self.step == self.stop_step:
-                    log_file.flush()
                     self.save()
-        bar.close()
-        return self.out
+        finally:
+            bar.close()
+            if log_file:
+                log_file.close()
+
+
+def _start_distributed(device: torch.device) -> tuple[int, int]:
+    """(rank, world size): under torchrun the process group is started (gloo on CPU, nccl on
+    CUDA); otherwise (0, 1)."""
+    import torch.distributed as dist
+
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return 0, 1
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return dist.get_rank(), dist.get_world_size()
+
+
+def _stop_distributed() -> None:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def _gather_rows(tensor: Tensor, world: int) -> Tensor:
+    """Every process's rows of ``tensor``, in process order (the tensor itself without torchrun)."""
+    if world == 1:
+        return tensor
+    import torch.distributed as dist
+
+    send = tensor.to(torch.uint8) if tensor.dtype == torch.bool else tensor  # gloo has no bool
+    parts = [torch.empty_like(send) for _ in range(world)]
+    dist.all_gather(parts, send.contiguous())
+    return torch.cat(parts).to(tensor.dtype)
 
 
 def train(cfg: DriveMambaConfig, options: TrainOptions, resume: bool = False) -> Path:
