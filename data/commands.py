@@ -30,6 +30,7 @@ def _add_generate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=DEFAULT_WIDTH, help=f"image width (default {DEFAULT_WIDTH})")
     parser.add_argument("--height", type=int, default=DEFAULT_HEIGHT, help=f"image height (default {DEFAULT_HEIGHT})")
     parser.add_argument("--val-every", type=int, default=5, help="every n-th scene goes to synth_val (default 5)")
+    parser.add_argument("--workers", type=int, default=1, help="scenes built in parallel processes (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_cmd_generate)
 
@@ -37,8 +38,9 @@ def _add_generate_arguments(parser: argparse.ArgumentParser) -> None:
 def _cmd_generate(args: argparse.Namespace) -> int:
     import time
 
-    from drivemamba.data.generate import GenerateOptions, format_summary, generate, parse_scenarios
     from tqdm import tqdm
+
+    from drivemamba.data.generate import GenerateOptions, format_summary, generate, parse_scenarios
 
     options = GenerateOptions(
         seed=args.seed,
@@ -50,7 +52,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     )
     start = time.perf_counter()
     with tqdm(total=args.scenes * args.frames, unit="keyframe", disable=args.no_progress) as bar:
-        summary = generate(args.out, args.scenes, options, progress=bar.update)
+        summary = generate(args.out, args.scenes, options, progress=bar.update, workers=args.workers)
     elapsed = time.perf_counter() - start
     print(
         f"wrote {summary['scenes']} scenes, {summary['samples']} samples, "

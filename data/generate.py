@@ -77,29 +77,52 @@ def generate(
     num_scenes: int,
     options: GenerateOptions = GenerateOptions(),
     progress: Callable[[int], None] | None = None,
+    workers: int = 1,
 ) -> dict:
     """Generate (or finish generating) ``num_scenes`` scenes under ``out``. ``progress`` is
-    called with the number of keyframes done since the last call. Returns the summary
-    (scene count, samples, event counts per split)."""
-    from drivemamba.data.render import render_keyframe, scene_lighting  # noqa: F401  (fail early)
-
+    called with the number of keyframes done since the last call. With ``workers`` > 1 the
+    scenes are built in that many processes (the output is the same: each scene depends on
+    its index only). Returns the summary (scene count, samples, event counts per split)."""
     out = Path(out)
     work = out / WORK_DIR
     work.mkdir(parents=True, exist_ok=True)
     _check_options(work, options)
-    cameras = camera_rig(options.width, options.height)
     _write_map_mask(out)
-    for index in range(num_scenes):
-        fragment_path = work / f"scene-{index:04d}.json"
-        if fragment_path.exists():
-            if progress:
-                progress(options.num_keyframes)
-            continue
-        fragment = build_scene(out, index, options, cameras, progress)
-        tmp = fragment_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(fragment))
-        os.replace(tmp, fragment_path)
+    pending = [i for i in range(num_scenes) if not _fragment_path(out, i).exists()]
+    if progress:
+        progress((num_scenes - len(pending)) * options.num_keyframes)
+    if workers > 1 and len(pending) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # spawn, not fork: the parent may hold OpenMP / BLAS thread pools that a fork would copy mid-state.
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+            futures = [pool.submit(_build_and_store, out, index, options) for index in pending]
+            for future in as_completed(futures):
+                future.result()
+                if progress:
+                    progress(options.num_keyframes)
+    else:
+        for index in pending:
+            _build_and_store(out, index, options, progress)
     return assemble(out, num_scenes, options)
+
+
+def _fragment_path(out: Path, index: int) -> Path:
+    return out / WORK_DIR / f"scene-{index:04d}.json"
+
+
+def _build_and_store(
+    out: Path, index: int, options: GenerateOptions, progress: Callable[[int], None] | None = None
+) -> None:
+    """Build scene ``index`` and store its fragment last, atomically: a scene without its
+    fragment counts as not done and is built again."""
+    fragment = build_scene(out, index, options, camera_rig(options.width, options.height), progress)
+    path = _fragment_path(out, index)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(fragment))
+    os.replace(tmp, path)
 
 
 def _check_options(work: Path, options: GenerateOptions) -> None:

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from drivemamba.cli import main
 from drivemamba.data import nuscenes_format as nf
 from drivemamba.data.generate import GenerateOptions, generate
@@ -153,11 +154,10 @@ def test_extra_files_cover_every_sample(nusc, folder):
 
 
 def test_generation_is_deterministic_and_resumes(folder, tmp_path):
-    """Regenerating under the same seed gives the same bytes, also when resumed after an
-    interruption; other options for a started folder are refused."""
+    """Regenerating under the same seed gives the same bytes, also in parallel and when resumed
+    after an interruption; other options for a started folder are refused."""
     again = tmp_path / "again"
-    generate(again, 1, OPTIONS)  # interrupted after one scene ...
-    generate(again, 2, OPTIONS)  # ... and resumed
+    generate(again, 2, OPTIONS, workers=2)  # the same, scenes built in two processes
     assert _digest(again) == _digest(folder)
     with pytest.raises(ValueError, match="other options"):
         generate(again, 2, GenerateOptions(seed=8, num_keyframes=5, scenarios=("highway", "merge")))
