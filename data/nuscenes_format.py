@@ -20,6 +20,11 @@ it. The layout under DIR:
   ``map_vectors.json`` (divider / boundary / ped_crossing polylines clipped to the map range),
   ``events.json`` (per scene: scenario, event, whether it happened).
 
+``num_lidar_pts`` holds the number of camera pixels (all six cameras) where the object is seen
+(there is no lidar), so the devkit's zero-point filter drops fully hidden objects as it drops
+lidar-less ones in nuScenes; ``visibility_token`` bins the seen fraction of the pixels the
+object would cover without occlusion.
+
 Conventions: rotations are quaternions (w, x, y, z) of a yaw about z; sizes are (width,
 length, height); timestamps are integer microseconds; the LIDAR_TOP sensor sits 1.84 m
 above the ego origin with the ego's axes (nuScenes' lidar is turned by 90 degrees; ours is
@@ -32,6 +37,7 @@ import hashlib
 import math
 
 import numpy as np
+
 from drivemamba.data.world import CAN_BUS_FIELDS, EGO_FUTURE_STEPS, FUTURE_KEYFRAMES, OBJECT_CLASSES
 
 VERSION = "v1.0-drivemamba"

@@ -80,6 +80,8 @@ _EGO_SPEED: dict[str, tuple[float, float]] = {
 
 # Scenarios with straight shoulders where rows of cones or barriers stand beside the road.
 ROADSIDE_SCENARIOS = ("highway", "exit", "merge", "two_way", "u_turn")
+# Scenarios slow enough for people walking along the roadside.
+SIDEWALK_SCENARIOS = ("two_way", "u_turn", "intersection", "roundabout")
 
 # CAN bus vector order, as the model reads it (DESIGN.md section 4).
 # (drivemamba.model.config.CAN_BUS_FIELDS is the same tuple; a test keeps them equal.)
@@ -392,6 +394,14 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
     roadside = 0
     if spec.scenario in ROADSIDE_SCENARIOS and rng.random() < 0.7:
         roadside = _place_roadside(road, ego, rng, lambda: next(next_id), Obstacle)
+    walkers: list = []
+    if spec.scenario in SIDEWALK_SCENARIOS:
+        for _ in range(int(rng.integers(0, 4))):
+            duration = (spec.num_keyframes + FUTURE_KEYFRAMES) * KEYFRAME_DT
+            walker = _place_sidewalk_walker(road, ego, rng, Pedestrian, duration)
+            if walker is not None:
+                walker.clock, walker.dm_id = clock, next(next_id)
+                walkers.append(walker)
 
     event = spec.event or str(rng.choice(SCENARIO_EVENTS[spec.scenario]))
     total_keyframes = spec.num_keyframes + FUTURE_KEYFRAMES
@@ -399,7 +409,6 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
     event_time = float(rng.uniform(1.0, max(1.5, (spec.num_keyframes - 4) * KEYFRAME_DT)))
     state = {"triggered": False}
     event_lines: list[MapLine] = []  # map elements that an event brings (a zebra crossing)
-    walkers: list = []
 
     def trigger_event() -> None:
         lane = ego.lane
@@ -653,6 +662,33 @@ def _place_roadside(road, ego, rng: np.random.Generator, new_id, obstacle_class)
         road.objects.append(obstacle)
         placed += 1
     return placed
+
+
+def _place_sidewalk_walker(road, ego, rng: np.random.Generator, pedestrian_class, duration: float):
+    """A pedestrian walking along the roadside (beside the outermost lane, off every lane) near
+    the ego's path, on a straight stretch long enough for the whole scene; None if the spot
+    drawn does not allow it."""
+    from highway_env.road.lane import StraightLane
+
+    ahead = _lane_ahead(road, ego, float(rng.uniform(-10.0, 80.0)), with_index=True)
+    if ahead is None:
+        return None
+    (from_node, to_node, _), _, s = ahead
+    edge = road.network.graph[from_node][to_node][-1]
+    speed = float(rng.uniform(1.0, 1.6))
+    forward = rng.random() < 0.5
+    room = (edge.length - s) if forward else s
+    if not isinstance(edge, StraightLane) or room < speed * duration + 5.0:
+        return None
+    position = edge.position(s, edge.width_at(s) / 2 + float(rng.uniform(1.6, 3.0)))
+    lanes = [lane for to_dict in road.network.graph.values() for ls in to_dict.values() for lane in ls]
+    if any(lane.on_lane(position, margin=1.0) for lane in lanes):
+        return None
+    walker = pedestrian_class(road, position, edge.heading_at(s) + (0.0 if forward else math.pi), speed)
+    _set_size(walker, "pedestrian", rng)
+    walker.collidable = False
+    road.vehicles.append(walker)
+    return walker
 
 
 def _clear_lane_stretch(road, ego, lane, s_start: float, s_end: float) -> None:

@@ -112,6 +112,18 @@ def test_roadside_cones_and_barriers_stand_off_the_lanes():
     assert min(k.ego.can_bus[0] for k in log.keyframes) > 15.0
 
 
+def test_people_walk_beside_the_road_not_on_it():
+    from shapely.geometry import Point, Polygon
+
+    log = simulate_scene(SceneSpec("w", "u_turn", 2, 8, "none"))
+    lanes = [Polygon(p) for p in log.lane_surfaces]
+    walking = [a for k in log.keyframes for a in k.agents if a.cls == "pedestrian"]
+    assert walking and all(a.moving for a in walking)
+    for agent in walking:
+        assert not any(lane.contains(Point(agent.center[:2])) for lane in lanes)
+        assert 0.9 < np.linalg.norm(agent.velocity) < 1.7
+
+
 @pytest.mark.parametrize(
     "scenario,event",
     [
