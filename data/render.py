@@ -17,7 +17,10 @@ machines, and GL is faster at high resolution. The ray caster was chosen because
   and reproducible, and for running in CI and containers without a GL stack;
 - the world is made of planes and cuboids, which a vectorised ray caster handles in a few
   array operations per object (restricted to the object's projected bounding rectangle),
-  fast enough at the default 352 x 128 per camera (tens of milliseconds per keyframe).
+  fast enough at the default 352 x 128 per camera: about 0.13 s for the six cameras of a
+  keyframe on one core, about half of the generation time (panda3d was measured at 27 ms for
+  six 704 x 256 cameras; at 704 x 256 the ray caster takes about four times as long as at
+  the default size).
 The ground is textured from a bird's-eye image of the road drawn with OpenCV per keyframe
 (a fine 0.1 m level near the ego and a coarse 0.4 m level out to 240 m), looked up with
 ``cv2.remap``.
@@ -29,6 +32,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
 from drivemamba.data.rig import Camera, yaw_rotation
 from drivemamba.data.world import Keyframe, MapLine, SceneLog
 

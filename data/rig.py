@@ -9,12 +9,13 @@ Frames (DESIGN.md section 3): the ego frame is x forward, y left, z up, metres, 
 origin on the ground under the centre of the ego's footprint. A camera frame is OpenCV's: x
 right, y down, z forward (the nuScenes convention for camera calibrated_sensor rows).
 
-The poses are nuScenes' (the calibrated_sensor rows of the public devkit's v1.0-mini,
-rounded), moved 1.3 m back because nuScenes measures from the rear axle and we measure from
-the footprint's centre. The intrinsics are nuScenes' at 1600 x 900 (focal 1266 px for the
-five 70-degree cameras, 809 px for the 110-degree back camera), resized to the requested
-width and cropped at the top to the requested height, which is what the usual nuScenes
-pipelines do (1600 x 900 -> 704 x 396 -> bottom 704 x 256).
+The poses are close to nuScenes' (positions and yaws of its calibrated_sensor rows,
+rounded; nuScenes' cameras also pitch and roll by a degree or so, ours do not), moved 1.3 m
+back because nuScenes measures from the rear axle and we measure from the footprint's centre.
+The intrinsics are nuScenes' at 1600 x 900 (focal 1266 px, a 65-degree horizontal field of
+view, for five cameras; 809 px, 90 degrees, for the back one), resized to the requested width
+and cropped at the top to the requested height, which is what the usual nuScenes pipelines do
+(1600 x 900 -> 704 x 396 -> bottom 704 x 256).
 """
 
 from __future__ import annotations
