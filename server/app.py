@@ -1,0 +1,358 @@
+"""The REST transport: a FastAPI app over the data plane (DESIGN.md section 6).
+
+``create_app(settings)`` builds the app. Its lifespan loads and warms up the model in a thread
+(``/healthz`` answers meanwhile, ``/readyz`` says 503 until it is done), sweeps idle streams
+while it runs, and on shutdown lets the batcher finish the frames in flight.
+
+Endpoints: ``PUT/GET/DELETE /v1/streams/{id}``, ``GET /v1/streams``, ``POST
+/v1/streams/{id}/frames`` (multipart: one JPEG or PNG file part per camera, named by camera, and
+a JSON ``meta`` part; ``score_threshold`` and ``top_k`` as query parameters), ``GET /v1/model``,
+``/healthz``, ``/readyz``, ``/metrics``, OpenAPI at ``/docs``.
+
+Around every request, ``RequestContext`` (plain ASGI, outermost) gives it an ID (the client's
+``X-Request-ID`` or a new one, echoed back), refuses a body over the limit with 413 before the
+app reads it, checks the bearer token when one is set (all but ``/healthz`` and ``/readyz``),
+and records the metrics and a JSON log line. Every error is ``{"error": {"code", "message",
+"request_id"}}``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import re
+import secrets
+import time
+import uuid
+from collections.abc import AsyncIterator, Callable
+from typing import Annotated
+
+from fastapi import FastAPI, Path, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from drivemamba import __version__
+from drivemamba.server import errors
+from drivemamba.server.dataplane import DataPlane, Options
+from drivemamba.server.metrics import Metrics
+from drivemamba.server.schemas import (
+    ErrorBody,
+    FrameMeta,
+    FrameResult,
+    Health,
+    ModelInfo,
+    RigRequest,
+    StreamInfo,
+    StreamList,
+)
+from drivemamba.server.settings import ServerSettings
+
+log = logging.getLogger("drivemamba.server")
+
+OPEN_PATHS = frozenset({"/healthz", "/readyz"})
+REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
+DRAIN_FACTOR = 8  # an oversize body up to this many times the limit is read and dropped, so the client sees the 413
+StreamId = Annotated[str, Path(pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$", description="the vehicle stream")]
+ERROR_RESPONSES = {
+    status: {"model": ErrorBody, "description": text}
+    for status, text in (
+        (400, "bad request"),
+        (401, "missing or wrong bearer token"),
+        (404, "unknown stream"),
+        (409, "frame out of order"),
+        (413, "body too large"),
+        (415, "not JPEG or PNG"),
+        (422, "invalid request"),
+        (503, "not ready, or full"),
+    )
+}
+FRAME_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["meta"],
+                    "properties": {
+                        "meta": {"type": "string", "description": "JSON: timestamp, ego_to_global, can_bus, command"}
+                    },
+                    "additionalProperties": {
+                        "type": "string",
+                        "format": "binary",
+                        "description": "one JPEG or PNG file per camera, the part named by the camera",
+                    },
+                }
+            }
+        },
+    }
+}
+
+
+def error_response(status: int, code: str, message: str, request_id: str | None, headers=None) -> JSONResponse:
+    body = {"error": {"code": code, "message": message, "request_id": request_id}}
+    return JSONResponse(body, status_code=status, headers={**(headers or {}), "X-Request-ID": request_id or ""})
+
+
+class RequestContext:
+    """Request ID, body limit, bearer token, metrics and the access log, as plain ASGI."""
+
+    def __init__(self, app: ASGIApp, settings: ServerSettings, metrics: Metrics) -> None:
+        self.app = app
+        self.max_body = settings.max_body_bytes
+        self.token = settings.token
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+        given = headers.get("x-request-id", "")
+        request_id = given if REQUEST_ID.match(given) else uuid.uuid4().hex
+        scope.setdefault("state", {}).update(request_id=request_id, started=started)
+        status = 500
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                message["headers"] = [
+                    *[(k, v) for k, v in message.get("headers", []) if k.lower() != b"x-request-id"],
+                    (b"x-request-id", request_id.encode()),
+                ]
+            await send(message)
+
+        try:
+            refusal = self._refusal(scope, headers, request_id)
+            if refusal is not None:
+                if refusal.status_code == 413:
+                    await self._drain(receive, int(headers["content-length"]))
+                await refusal(scope, receive, send_with_id)
+                status = refusal.status_code
+            else:
+                await self.app(scope, self._limited(receive), send_with_id)
+        finally:
+            route = scope.get("route")
+            route_path = getattr(route, "path", "unmatched")
+            seconds = time.perf_counter() - started
+            self.metrics.requests.labels(scope["method"], route_path, str(status)).inc()
+            self.metrics.request_seconds.labels(route_path).observe(seconds)
+            log.info(
+                "%s %s %d",
+                scope["method"],
+                scope["path"],
+                status,
+                extra={"request_id": request_id, "route": route_path, "status": status, "ms": round(seconds * 1e3, 2)},
+            )
+
+    def _refusal(self, scope: Scope, headers: dict[str, str], request_id: str) -> JSONResponse | None:
+        if self.token and scope["path"] not in OPEN_PATHS:
+            scheme, _, given = headers.get("authorization", "").partition(" ")
+            if scheme.lower() != "bearer" or not secrets.compare_digest(given.strip(), self.token):
+                return error_response(
+                    401, "unauthorized", "a bearer token is required", request_id, {"WWW-Authenticate": "Bearer"}
+                )
+        length = headers.get("content-length")
+        if length is not None:
+            if not length.isdigit():
+                return error_response(400, "bad_request", "Content-Length is not a number", request_id)
+            if int(length) > self.max_body:
+                return error_response(
+                    413, "body_too_large", f"the body is {length} bytes, the limit {self.max_body}", request_id
+                )
+        return None
+
+    async def _drain(self, receive: Receive, length: int) -> None:
+        """Read and drop a refused body (up to a bound), so that the client gets to read the 413."""
+        if length > DRAIN_FACTOR * self.max_body:
+            return
+        more = True
+        while more:
+            message = await receive()
+            more = message.get("more_body", False) and message["type"] == "http.request"
+
+    def _limited(self, receive: Receive) -> Receive:
+        """``receive`` that raises 413 once a body without a (truthful) Content-Length passes the limit."""
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.max_body:
+                    raise errors.too_large(f"the body passed the limit of {self.max_body} bytes")
+            return message
+
+        return limited
+
+
+def create_app(
+    settings: ServerSettings | None = None,
+    plane: DataPlane | None = None,
+    on_fatal: Callable[[], None] | None = None,
+) -> FastAPI:
+    """The app; ``plane`` may come pre-built (tests), ``on_fatal`` runs if the model fails to load."""
+    settings = settings or ServerSettings()
+    plane = plane or DataPlane(settings)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        loading = asyncio.create_task(_load(plane, on_fatal))
+        sweeping = asyncio.create_task(_sweep(plane, min(5.0, settings.idle_timeout_s / 4)))
+        try:
+            yield
+        finally:
+            sweeping.cancel()
+            loading.cancel()
+            await asyncio.to_thread(plane.close)
+
+    app = FastAPI(
+        title="DriveMamba",
+        version=__version__,
+        summary="3D detection, motion, map and planning from six cameras, with per-stream temporal memory",
+        lifespan=lifespan,
+        responses=ERROR_RESPONSES,
+    )
+    app.state.plane = plane
+    app.add_middleware(RequestContext, settings=settings, metrics=plane.metrics)
+    _add_error_handlers(app)
+
+    # --- health and metrics -----------------------------------------------------------------
+
+    @app.get("/healthz", response_model=Health, tags=["health"])
+    async def healthz() -> Health:
+        return Health(status="ok")
+
+    @app.get("/readyz", response_model=Health, tags=["health"], responses={503: {"model": Health}})
+    async def readyz() -> Response:
+        if plane.ready:
+            return JSONResponse(Health(status="ready").model_dump())
+        status, detail = ("failed", plane.load_error) if plane.load_error else ("loading", None)
+        return JSONResponse(Health(status=status, detail=detail).model_dump(), status_code=503)
+
+    @app.get("/metrics", tags=["health"], response_class=Response)
+    async def metrics() -> Response:
+        return Response(plane.metrics.render(), media_type=plane.metrics.content_type)
+
+    # --- model and streams ------------------------------------------------------------------
+
+    @app.get("/v1/model", response_model=ModelInfo, tags=["model"])
+    async def model_info() -> ModelInfo:
+        return plane.model_info()
+
+    @app.get("/v1/streams", response_model=StreamList, tags=["streams"])
+    async def list_streams() -> StreamList:
+        return plane.list_streams()
+
+    @app.put("/v1/streams/{stream_id}", response_model=StreamInfo, tags=["streams"], status_code=200)
+    async def put_stream(stream_id: StreamId, rig: RigRequest) -> JSONResponse:
+        """Register a stream's camera rig, or reset an existing stream (201 when new)."""
+        info, created = await plane.register_stream(stream_id, rig)
+        return JSONResponse(info.model_dump(), status_code=201 if created else 200)
+
+    @app.get("/v1/streams/{stream_id}", response_model=StreamInfo, tags=["streams"])
+    async def get_stream(stream_id: StreamId) -> StreamInfo:
+        return plane.stream_info(stream_id)
+
+    @app.delete("/v1/streams/{stream_id}", status_code=204, tags=["streams"], response_class=Response)
+    async def delete_stream(stream_id: StreamId) -> Response:
+        plane.delete_stream(stream_id)
+        return Response(status_code=204)
+
+    @app.post("/v1/streams/{stream_id}/frames", response_model=FrameResult, tags=["streams"], openapi_extra=FRAME_BODY)
+    async def post_frame(
+        request: Request,
+        stream_id: StreamId,
+        score_threshold: Annotated[float | None, Query(ge=0, le=1, description="default: the server's")] = None,
+        top_k: Annotated[int | None, Query(ge=0, le=10_000, description="default: the server's")] = None,
+    ) -> JSONResponse:
+        """Run one multi-camera frame of a stream: detections, forecasts, map and plan."""
+        parts, meta = await _read_frame(request)
+        options = Options(
+            score_threshold=settings.score_threshold if score_threshold is None else score_threshold,
+            top_k=settings.top_k if top_k is None else top_k,
+        )
+        result = await plane.infer(stream_id, parts, meta, options, started=request.state.started)
+        return JSONResponse(result)
+
+    return app
+
+
+async def _read_frame(request: Request) -> tuple[dict[str, bytes], FrameMeta]:
+    """The image parts (raw bytes by camera name) and the parsed ``meta`` of a multipart frame."""
+    if not request.headers.get("content-type", "").startswith("multipart/form-data"):
+        raise errors.unsupported_media("a frame is multipart/form-data: one file part per camera and a meta part")
+    parts: dict[str, bytes] = {}
+    meta_raw: str | bytes | None = None
+    async with request.form(max_files=64, max_fields=16) as form:
+        for name, value in form.multi_items():
+            if name == "meta":
+                meta_raw = await value.read() if isinstance(value, UploadFile) else value
+            elif not isinstance(value, UploadFile):
+                raise errors.invalid(f"part {name!r} must be a file (give it a filename)", code="not_a_file")
+            elif name in parts:
+                raise errors.invalid(f"camera {name} has two image parts", code="camera_set")
+            else:
+                parts[name] = await value.read()
+    if meta_raw is None:
+        raise errors.invalid("the frame has no meta part", code="missing_meta")
+    try:
+        meta = FrameMeta.model_validate_json(meta_raw)
+    except ValidationError as error:
+        raise errors.invalid(f"meta: {_describe(error.errors())}", code="invalid_meta") from None
+    return parts, meta
+
+
+def _describe(problems: list[dict]) -> str:
+    return "; ".join(f"{'.'.join(str(p) for p in e.get('loc', ())) or 'body'}: {e.get('msg')}" for e in problems)
+
+
+def _add_error_handlers(app: FastAPI) -> None:
+    def request_id(request: Request) -> str | None:
+        return getattr(request.state, "request_id", None)
+
+    @app.exception_handler(errors.ServerError)
+    async def server_error(request: Request, error: errors.ServerError) -> JSONResponse:
+        return error_response(error.status, error.code, error.message, request_id(request), error.headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, error: RequestValidationError) -> JSONResponse:
+        return error_response(422, "invalid_request", _describe(list(error.errors())), request_id(request))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
+        codes = {400: "bad_request", 404: "not_found", 405: "method_not_allowed", 413: "body_too_large"}
+        code = codes.get(error.status_code, f"http_{error.status_code}")
+        return error_response(error.status_code, code, str(error.detail), request_id(request), error.headers)
+
+    @app.exception_handler(Exception)
+    async def internal_error(request: Request, error: Exception) -> JSONResponse:
+        log.exception("unhandled error", extra={"request_id": request_id(request)})
+        return error_response(500, "internal_error", f"{type(error).__name__}: {error}", request_id(request))
+
+
+async def _load(plane: DataPlane, on_fatal: Callable[[], None] | None) -> None:
+    try:
+        await asyncio.to_thread(plane.load)
+    except Exception as error:
+        plane.load_error = f"the model failed to load: {type(error).__name__}: {error}"
+        log.exception(plane.load_error)
+        if on_fatal is not None:
+            on_fatal()
+
+
+async def _sweep(plane: DataPlane, every_s: float) -> None:
+    while True:
+        await asyncio.sleep(every_s)
+        try:
+            plane.sweep()
+        except Exception:
+            log.exception("stream sweep failed")

@@ -1,0 +1,292 @@
+"""The data plane: what the server does, independent of the transport that asks for it.
+
+The REST app (``app.py``) and, later, the Open Inference Protocol endpoints call the same
+methods: register, inspect, list and delete streams, and run a frame. ``infer`` takes encoded
+images (decode, validate, run, postprocess); ``infer_arrays`` takes decoded ones and is the
+stateful core: under the stream's lock it admits the frame (order, resets), builds the model's
+frame (rig, pose, float32 time step computed in float64), waits for the batcher and commits the
+new memory. Every check happens before the commit, so a refused frame leaves the stream as it
+was.
+
+``load`` (blocking, run in a thread by the app's lifespan) builds the runtime, warms it up and
+starts the batcher; until it has finished the plane is not ready.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivemamba.export.runtime import Runtime
+from drivemamba.model.config import CAN_BUS_FIELDS, COMMANDS
+from drivemamba.server import errors, postprocess
+from drivemamba.server.batching import Batcher
+from drivemamba.server.decode import decode_cameras
+from drivemamba.server.metrics import Metrics
+from drivemamba.server.models import describe_source, load_runtime
+from drivemamba.server.schemas import FrameMeta, ModelInfo, RigRequest, StreamInfo, StreamList
+from drivemamba.server.settings import ServerSettings
+from drivemamba.server.streams import Stream, StreamTable
+
+log = logging.getLogger("drivemamba.server")
+
+
+@dataclass(frozen=True)
+class Options:
+    """Per-request choices of the answer."""
+
+    score_threshold: float
+    top_k: int
+
+
+class DataPlane:
+    def __init__(self, settings: ServerSettings, runtime: Runtime | None = None) -> None:
+        """``runtime``: serve this one instead of the settings' model source (tests)."""
+        self.settings = settings
+        self.metrics = Metrics(settings.max_batch)
+        self._given_runtime = runtime
+        self.runtime: Runtime | None = None
+        self.batcher: Batcher | None = None
+        self.streams: StreamTable | None = None
+        self.load_error: str | None = None
+        self.incoming = 0  # frames between arrival and the end of their model step (the batcher reads it)
+        self.warmup_s: float | None = None
+
+    # --- life cycle -------------------------------------------------------------------------
+
+    def load(self) -> None:
+        """Build (or take) the runtime, warm it up and start the batcher (blocking)."""
+        s = self.settings
+        log.info("loading %s", "the given runtime" if self._given_runtime else describe_source(s))
+        runtime = self._given_runtime or load_runtime(s)
+        self.warmup_s = runtime.warmup(s.warmup_frames) if s.warmup_frames else 0.0
+        cfg = runtime.config
+        self.streams = StreamTable(
+            max_streams=s.max_streams,
+            idle_timeout_s=s.idle_timeout_s,
+            forget_after_s=s.forget_after_s,
+            max_time_gap_s=s.max_time_gap_s,
+            max_pose_jump_m=s.max_pose_jump_m,
+            memory_frames=cfg.memory_frames,
+        )
+        self.streams.on_expire = lambda stream: self.metrics.expired.inc()
+        self.batcher = Batcher(
+            runtime, s.max_batch, s.max_queue_delay_ms / 1000, s.max_queue, self.metrics, incoming=lambda: self.incoming
+        )
+        self.batcher.start()
+        self.runtime = runtime
+        info = runtime.info
+        log.info(
+            "ready: %s %s on %s, %d x %d, batch %s, warm-up frame %.0f ms",
+            info.name,
+            info.version,
+            info.runtime,
+            cfg.image_width,
+            cfg.image_height,
+            self.batcher.max_batch,
+            self.warmup_s * 1000,
+        )
+
+    def close(self) -> None:
+        if self.batcher is not None:
+            self.batcher.stop()
+
+    @property
+    def ready(self) -> bool:
+        return self.runtime is not None
+
+    def _require_ready(self) -> tuple[Runtime, StreamTable, Batcher]:
+        if self.runtime is None or self.streams is None or self.batcher is None:
+            raise errors.unavailable(self.load_error or "the model is still loading", code="not_ready", retry_after_s=5)
+        return self.runtime, self.streams, self.batcher
+
+    def model_info(self) -> ModelInfo:
+        runtime, _, _ = self._require_ready()
+        info, cfg = runtime.info, runtime.config
+        return ModelInfo(
+            name=info.name,
+            version=info.version,
+            runtime=info.runtime,
+            batch_size=info.batch_size,
+            cameras=list(cfg.cameras),
+            image_width=cfg.image_width,
+            image_height=cfg.image_height,
+            detection_classes=list(cfg.detection_classes),
+            map_classes=list(cfg.map_classes),
+            can_bus_dim=cfg.can_bus_dim,
+            commands=list(COMMANDS),
+        )
+
+    def sweep(self) -> None:
+        if self.streams is not None:
+            self.streams.sweep()
+            self._update_stream_gauges()
+
+    # --- streams ----------------------------------------------------------------------------
+
+    async def register_stream(self, stream_id: str, rig: RigRequest) -> tuple[StreamInfo, bool]:
+        """Register a stream's rig, or reset the stream; returns its info and whether it is new."""
+        runtime, table, _ = self._require_ready()
+        cameras = runtime.config.cameras
+        missing = [c for c in cameras if c not in rig.cameras]
+        unknown = [c for c in rig.cameras if c not in cameras]
+        if missing or unknown:
+            raise errors.invalid(
+                f"the rig must calibrate exactly the cameras {list(cameras)}"
+                + (f"; missing {missing}" if missing else "")
+                + (f"; unknown {unknown}" if unknown else ""),
+                code="camera_set",
+            )
+        intrinsics = np.array([rig.cameras[c].intrinsics for c in cameras], dtype=np.float32)
+        cam_to_ego = np.array([rig.cameras[c].cam_to_ego for c in cameras], dtype=np.float32)
+        stream, created = await table.put(stream_id, intrinsics, cam_to_ego)
+        self._update_stream_gauges()
+        return self._info(stream), created
+
+    def stream_info(self, stream_id: str) -> StreamInfo:
+        _, table, _ = self._require_ready()
+        return self._info(table.get(stream_id))
+
+    def delete_stream(self, stream_id: str) -> None:
+        _, table, _ = self._require_ready()
+        table.delete(stream_id)
+        self._update_stream_gauges()
+
+    def list_streams(self) -> StreamList:
+        _, table, _ = self._require_ready()
+        return StreamList(streams=[self._info(s) for s in table.streams()], max_streams=table.max_streams)
+
+    def _info(self, stream: Stream) -> StreamInfo:
+        assert self.runtime is not None and self.streams is not None
+        return StreamInfo(
+            stream_id=stream.stream_id,
+            cameras=list(self.runtime.config.cameras),
+            frames=stream.frames,
+            memory_frames=stream.memory_frames,
+            last_timestamp=stream.last_timestamp,
+            idle_s=round(self.streams.idle_s(stream), 3),
+            expired=stream.pending_reset == "expired",
+            memory_bytes=stream.memory_bytes,
+        )
+
+    def _update_stream_gauges(self) -> None:
+        if self.streams is not None:
+            streams = self.streams.streams()
+            self.metrics.streams.set(len(streams))
+            self.metrics.memory_bytes.set(sum(s.memory_bytes for s in streams))
+
+    # --- frames -----------------------------------------------------------------------------
+
+    async def infer(
+        self, stream_id: str, parts: dict[str, bytes], meta: FrameMeta, options: Options, started: float
+    ) -> dict:
+        """Decode a frame's images and run it (``started``: ``time.perf_counter()`` at arrival)."""
+        runtime, table, _ = self._require_ready()
+        table.get(stream_id)  # 404 before any decoding
+        cfg = runtime.config
+        missing = [c for c in cfg.cameras if c not in parts]
+        unknown = [name for name in parts if name not in cfg.cameras]
+        if missing or unknown:
+            raise errors.invalid(
+                f"a frame needs one image part per camera {list(cfg.cameras)}"
+                + (f"; missing {missing}" if missing else "")
+                + (f"; unknown parts {unknown}" if unknown else ""),
+                code="camera_set",
+            )
+        t0 = time.perf_counter()
+        self.incoming += 1
+        try:
+            images = await asyncio.to_thread(decode_cameras, parts, cfg.cameras, cfg.image_height, cfg.image_width)
+        finally:
+            self.incoming -= 1
+        decode_s = time.perf_counter() - t0
+        return await self.infer_arrays(stream_id, images, meta, options, started, decode_s)
+
+    async def infer_arrays(
+        self,
+        stream_id: str,
+        images: np.ndarray,
+        meta: FrameMeta,
+        options: Options,
+        started: float,
+        decode_s: float = 0.0,
+    ) -> dict:
+        """Run one frame of decoded images (uint8 [cameras, 3, H, W]) for a stream: the result JSON."""
+        runtime, table, batcher = self._require_ready()
+        cfg = runtime.config
+        pose = np.asarray(meta.ego_to_global, dtype=np.float64)
+        can_bus = np.zeros(cfg.can_bus_dim, dtype=np.float32)
+        if meta.can_bus is not None:
+            if len(meta.can_bus) != cfg.can_bus_dim:
+                raise errors.invalid(f"can_bus must hold {cfg.can_bus_dim} numbers: {', '.join(CAN_BUS_FIELDS)}")
+            can_bus[:] = meta.can_bus
+        try:
+            command = meta.command_index()
+        except ValueError as error:
+            raise errors.invalid(str(error)) from None
+
+        stream = table.get(stream_id)
+        self.incoming += 1
+        try:
+            async with stream.lock:
+                if table.get(stream_id) is not stream:  # deleted or replaced while this frame waited
+                    raise errors.not_found(f"stream {stream_id!r} was deleted")
+                admission = table.admit(stream, meta.timestamp, pose)
+                frame = {
+                    "images": images[None],
+                    "intrinsics": stream.intrinsics[None],
+                    "cam_to_ego": stream.cam_to_ego[None],
+                    "ego_to_global": pose.astype(np.float32)[None],
+                    "time_delta": np.array([admission.time_delta], dtype=np.float32),
+                    "can_bus": can_bus[None],
+                    "command": np.array([command], dtype=np.int64),
+                }
+                state = admission.state if admission.state is not None else runtime.initial_state(1)
+                step = await batcher.submit(stream_id, frame, state)
+                frame_index = table.commit(stream, admission, meta.timestamp, pose, step.state)
+        finally:
+            self.incoming -= 1
+
+        t0 = time.perf_counter()
+        body = postprocess.result_body(step.outputs, cfg, command, options.score_threshold, options.top_k)
+        postprocess_s = time.perf_counter() - t0
+        total_s = time.perf_counter() - started
+        self._observe(decode_s, step.queue_s, step.inference_s, postprocess_s, total_s)
+        if admission.reset_reason is not None:
+            self.metrics.resets.labels(admission.reset_reason).inc()
+        info = runtime.info
+        return {
+            "stream_id": stream_id,
+            "frame_index": frame_index,
+            "timestamp": meta.timestamp,
+            "memory": {
+                "frames": admission.memory_frames,
+                "reset": admission.reset_reason is not None,
+                "reason": admission.reset_reason,
+            },
+            **body,
+            "timing_ms": {
+                "decode": round(decode_s * 1000, 3),
+                "queue": round(step.queue_s * 1000, 3),
+                "inference": round(step.inference_s * 1000, 3),
+                "postprocess": round(postprocess_s * 1000, 3),
+                "total": round(total_s * 1000, 3),
+            },
+            "batch_size": step.batch_size,
+            "model": {"name": info.name, "version": info.version, "runtime": info.runtime},
+        }
+
+    def _observe(self, decode_s: float, queue_s: float, inference_s: float, postprocess_s: float, total_s: float):
+        stage = self.metrics.stage_seconds
+        for name, seconds in (
+            ("decode", decode_s),
+            ("queue", queue_s),
+            ("inference", inference_s),
+            ("postprocess", postprocess_s),
+            ("total", total_s),
+        ):
+            stage.labels(name).observe(seconds)
