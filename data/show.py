@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from drivemamba.data.dataset import DETECTION_CLASSES, MAP_CLASSES, DriveLogDataset
 from drivemamba.data.rig import CAMERA_NAMES, box_corners
 
@@ -109,6 +110,7 @@ def render_sample(dataset: DriveLogDataset, index: int) -> np.ndarray:
 def show(root: str | Path, out: str | Path, index: int = 0, version: str | None = None, **dataset_options) -> Path:
     """Write the picture of sample ``index`` of a folder to ``out`` (PNG)."""
     import cv2
+
     from drivemamba.data.nuscenes_format import VERSION
 
     dataset = DriveLogDataset(root, version=version or VERSION, cameras=CAMERA_NAMES, **dataset_options)

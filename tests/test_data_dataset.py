@@ -8,6 +8,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+
 from drivemamba.data import nuscenes_format as nf
 from drivemamba.data.dataset import DETECTION_CLASSES, DriveLogDataset, StreamBatchSampler, collate_frames
 from drivemamba.data.generate import GenerateOptions, generate
@@ -127,6 +128,7 @@ def test_stream_batches_continue_each_stream(dataset):
 
 def test_show_draws_cameras_boxes_and_the_birds_eye_view(folder, tmp_path, capsys):
     import cv2
+
     from drivemamba.cli import main
     from drivemamba.data.show import CLASS_COLOURS, EGO_FUTURE_COLOUR
 

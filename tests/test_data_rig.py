@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from drivemamba.data.render import ego_to_world_matrix, render_keyframe, scene_lighting
 from drivemamba.data.rig import CAMERA_NAMES, box_corners, camera_rig, transform_points, yaw_rotation
 from drivemamba.data.world import Agent, EgoState, Keyframe, MapLine, SceneLog

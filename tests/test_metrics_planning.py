@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from drivemamba.eval.metrics import Obstacles, collision_rate, planning_l2, trajectory_yaws
 
 
