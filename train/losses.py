@@ -34,8 +34,12 @@ The terms (each already multiplied by its ``LossWeights`` entry, summed over the
   dividers with score >= 0.5 within 2 m, the absolute yaw difference folded to +-90 degrees,
   zero when the plan moves less than 1 m.
 
-Weights (``LossWeights``) are the ones of the projects each term comes from, which bring the
-terms to about the same magnitude (checked on the ``test`` and ``nano`` models at init).
+Weights (``LossWeights``) are the ones of the projects each term comes from (StreamPETR, MapTR,
+VAD), which those projects tuned to bring their terms to the same magnitude. Measured here at
+initialisation on generated drives, the weighted terms summed over blocks lie within about one
+order of magnitude (``test``: det 14, map 4, depth 3, motion 13, plan 38; planning and motion are
+the largest, as the highway's speeds give futures of tens of metres), and they fall together
+when the ``test`` model overfits a scene.
 """
 
 from __future__ import annotations

@@ -237,7 +237,7 @@ class Trainer:
         from safetensors.torch import load_file
 
         self.model.load_state_dict(load_file(str(self.out / WEIGHTS_FILE), device=str(self.device)))
-        trainer_state = torch.load(self.out / STATE_FILE, map_location=self.device, weights_only=False)
+        trainer_state = torch.load(self.out / STATE_FILE, map_location=self.device, weights_only=True)
         self.step = int(trainer_state["step"])
         self.optimizer.load_state_dict(trainer_state["optimizer"])
         memory = trainer_state["memory"]
@@ -248,7 +248,7 @@ class Trainer:
                 "resume with the same --batch-size and number of processes"
             )
         self.state = {k: v[self._rows].to(self.device) for k, v in memory.items()}
-        torch.set_rng_state(trainer_state["torch_rng"])
+        torch.set_rng_state(trainer_state["torch_rng"].cpu())
         if self.rank == 0:
             _truncate_log(self.out / LOG_FILE, self.step)
 
