@@ -18,6 +18,10 @@ def _run(args: argparse.Namespace) -> int:
         from drivemamba.bench import modules
 
         return modules.run(args.variants, args.frames, args.warmup)
+    if args.suite == "runtimes":
+        from drivemamba.bench import runtimes
+
+        return runtimes.run(args.variants, args.frames, args.warmup, args.compile)
     raise SystemExit(f"unknown suite {args.suite!r}")
 
 
@@ -36,4 +40,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     modules.add_argument("--variants", nargs="+", default=["tiny", "nano"])
     modules.add_argument("--frames", type=int, default=3, help="timed frames (after the warm-up)")
     modules.add_argument("--warmup", type=int, default=1)
+    rts = suites.add_parser("runtimes", help="torch eager, torch.compile and onnxruntime per frame")
+    rts.add_argument("--variants", nargs="+", default=["nano", "tiny"])
+    rts.add_argument("--frames", type=int, default=5, help="timed frames (after the warm-up)")
+    rts.add_argument("--warmup", type=int, default=2)
+    rts.add_argument("--compile", action="store_true", help="also time torch.compile (slow to compile)")
     bench.set_defaults(func=_run)

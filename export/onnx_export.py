@@ -88,6 +88,10 @@ def export_onnx(model: DriveMamba, path: str | Path, batch_size: int = 1, model_
                 dynamo=True,
                 external_data=False,
                 verbose=False,
+                # onnxscript's optimiser takes ~80% of the export time (its rewriter matches
+                # patterns across thousands of nodes) for what onnxruntime's own graph
+                # optimisation does again at load; it is left to onnxruntime.
+                optimize=False,
             )
         seconds = time.perf_counter() - start
     finally:

@@ -1,0 +1,79 @@
+"""``drivemamba bench runtimes``: torch eager, torch.compile and onnxruntime per frame, side by side.
+
+For each variant, one randomly initialised model (seeded) runs the same stream of example
+frames through every runtime, one runtime after the other in one process; the table gives
+the median milliseconds per frame after a warm-up, and each runtime's speed-up over torch
+eager. The ONNX file is exported once per variant and seed and cached under
+``~/.cache/drivemamba/onnx`` (``$DRIVEMAMBA_CACHE_DIR``), since export takes minutes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import statistics
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from drivemamba.export.runtime import OnnxRuntime, Runtime, TorchRuntime
+from drivemamba.model.config import DriveMambaConfig
+from drivemamba.model.drivemamba import DriveMamba, example_frame
+
+
+def cached_export(model: DriveMamba, variant: str, seed: int) -> Path:
+    """The model's ONNX file, exported on first use and kept in the cache."""
+    from drivemamba import __version__
+    from drivemamba.export.onnx_export import export_onnx
+
+    root = Path(os.environ.get("DRIVEMAMBA_CACHE_DIR") or Path.home() / ".cache" / "drivemamba") / "onnx"
+    source = "".join(Path(__file__).parents[1].joinpath(p).read_text() for p in ("model/drivemamba.py", "model/ssm.py"))
+    key = hashlib.sha256((model.cfg.to_json() + __version__ + source).encode()).hexdigest()[:12]
+    path = root / f"{variant}-seed{seed}-{key}.onnx"
+    if not path.exists():
+        export_onnx(model, path.with_suffix(".partial.onnx"), model_name=f"{variant}-random-{seed}")
+        path.with_suffix(".partial.onnx").rename(path)
+    return path
+
+
+def time_runtime(runtime: Runtime, frames: int, warmup: int) -> float:
+    """Median seconds per frame over ``frames`` streamed frames, after ``warmup`` frames."""
+    cfg = runtime.config
+    state = runtime.initial_state(1)
+    times = []
+    for k in range(warmup + frames):
+        frame = {n: t.numpy() for n, t in example_frame(cfg, 1, seed=k).items()}
+        start = time.perf_counter()
+        _, state = runtime.step(frame, state)
+        if k >= warmup:
+            times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def run(variants: Sequence[str], frames: int, warmup: int, compile: bool, seed: int = 0) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    threads = torch.get_num_threads()
+    rows = []
+    for variant in variants:
+        torch.manual_seed(seed)
+        model = DriveMamba(DriveMambaConfig.variant(variant)).eval()
+        runtimes: dict[str, Runtime] = {"torch eager": TorchRuntime(model)}
+        if compile:
+            runtimes["torch.compile"] = TorchRuntime(model, compile=True)
+        runtimes["onnxruntime"] = OnnxRuntime(cached_export(model, variant, seed), threads=threads)
+        seconds = {name: time_runtime(rt, frames, warmup) for name, rt in runtimes.items()}
+        rows.append((variant, seconds))
+    table = Table(title=f"runtimes, batch 1, {threads} threads: median ms per frame (x torch eager)")
+    table.add_column("variant")
+    names = list(rows[0][1])
+    for name in names:
+        table.add_column(name, justify="right")
+    for variant, seconds in rows:
+        eager = seconds["torch eager"]
+        table.add_row(variant, *[f"{seconds[n] * 1e3:.0f} ({eager / seconds[n]:.2f}x)" for n in names])
+    Console().print(table)
+    return 0
