@@ -122,13 +122,13 @@ def test_the_command_line_trains(folder, tmp_path, capsys):
     parser = argparse.ArgumentParser(prog="drivemamba")
     commands.register(parser.add_subparsers())
     run = tmp_path / "cli"
-    args = parser.parse_args(
-        ["train", "--config", "test", "--data", str(folder), "--out", str(run), "--max-steps", "1", "--no-progress"]
-    )
+    argv = ["train", "--config", "test", "--data", str(folder), "--out", str(run)]
+    args = parser.parse_args([*argv, "--max-steps", "1", "--no-progress", "--augment"])
     assert args.func(args) == 0
     with open(run / "log.csv", newline="") as f:
         assert len(list(csv.DictReader(f))) == 1
     assert str(run) in capsys.readouterr().out
+    assert json.loads((run / "config.json").read_text())["train"]["augment"] is True
 
 
 DDP_SCRIPT = """

@@ -41,6 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--workers", type=int, default=0, help="data-loading processes (default 0)")
     parser.add_argument("--device", default="auto", help="cpu, cuda, ... (default: cuda if present)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument(
+        "--augment", action="store_true", help="global augmentation: random rotation and flip of each frame"
+    )
     parser.add_argument("--resume", action="store_true", help="continue the run folder's last checkpoint")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_cmd_train)
@@ -69,6 +72,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         workers=args.workers,
         device=args.device,
         progress=not args.no_progress,
+        augment=args.augment,
     )
     run = train(resolve_config(args.config), options, resume=args.resume)
     print(f"run folder: {run}")

@@ -8,6 +8,10 @@ holds frame t of every stream, so the memory state is carried from one batch to 
 - Optimiser: AdamW, lr 2e-4, weight decay 0.01 except for biases, norm weights (every
   parameter of one dimension) and parameters flagged ``_no_weight_decay`` (Mamba's A_log, D);
   a linear warm-up, then a cosine decay to ``min_lr_ratio`` of the peak; gradient clipping.
+- Optionally (``--augment``) the appendix's global augmentation: a random rotation, translation
+  and flip of each frame's ego frame, applied to the targets with the camera extrinsics and the
+  ego pose moved to match (``GlobalAugmentation``, ``augment``).
+- Several processes through torchrun (DDP): each trains its share of the streams.
 - The run folder (``--out RUN``):
 
   - ``config.json``: the model config (``DriveMambaConfig.to_dict``) and the training options;
@@ -34,9 +38,9 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from drivemamba.model.config import VARIANTS, DriveMambaConfig
+from drivemamba.model.config import CAN_BUS_FIELDS, VARIANTS, DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba
-from drivemamba.train.losses import TERMS, DriveMambaLoss
+from drivemamba.train.losses import TERMS, DriveMambaLoss, FrameTargets
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -66,6 +70,103 @@ class TrainOptions:
     workers: int = 0
     device: str = "auto"
     progress: bool = True
+    augment: bool = False  # GlobalAugmentation's defaults on every frame
+
+
+# --- global augmentation (the paper's appendix) --------------------------------------------
+
+_CAN = {name: i for i, name in enumerate(CAN_BUS_FIELDS)}
+
+
+@dataclass(frozen=True)
+class GlobalAugmentation:
+    """Random rotation about z, translation and flip (y -> -y) of the ego frame, applied to the
+    targets (boxes, velocities, agent and ego futures, map) with the camera extrinsics moved to
+    match, so that images and targets stay aligned (BEVDet's and StreamPETR's global
+    augmentation; DriveMamba's appendix). Defaults: StreamPETR's +-22.5 degrees and no
+    translation (the plan starts at the ego's origin), BEVDet's flip with probability 0.5."""
+
+    rotation_rad: float = math.pi / 8
+    translation_std_m: float = 0.0
+    flip_probability: float = 0.5
+
+    def sample(self, generator: torch.Generator) -> Tensor:
+        """A random ego-frame transform A [4, 4] (new ego coordinates = A @ old)."""
+        u = torch.rand(4, generator=generator, dtype=torch.float64)
+        angle = (2 * u[0] - 1) * self.rotation_rad
+        flip = bool(u[1] < self.flip_probability)
+        shift = torch.randn(2, generator=generator, dtype=torch.float64) * self.translation_std_m
+        return ego_transform(float(angle), (float(shift[0]), float(shift[1])), flip)
+
+
+def ego_transform(angle: float, translation: tuple[float, float] = (0.0, 0.0), flip: bool = False) -> Tensor:
+    """[4, 4] float64: flip y (if asked), then rotate by ``angle`` about z, then translate in x, y."""
+    c, s = math.cos(angle), math.sin(angle)
+    transform = torch.eye(4, dtype=torch.float64)
+    transform[:2, :2] = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+    if flip:
+        transform[:2, 1] *= -1
+    transform[0, 3], transform[1, 3] = translation
+    return transform
+
+
+def augment(frame: dict[str, Tensor], targets: FrameTargets, transform: Tensor) -> tuple[dict, FrameTargets]:
+    """One frame (unbatched: the dataset's item["frame"]) and its targets in the ego frame moved by
+    ``transform`` [4, 4] (from ``ego_transform``). The world does not move: ego_to_global takes the
+    inverse, so the memory's poses stay consistent. With a flip, left and right swap: the command
+    (0 right <-> 1 left) and the CAN bus's lateral velocity and acceleration, yaw rate and steering."""
+    a = transform.to(torch.float64)
+    m = a[:2, :2]
+    t = a[:2, 3]
+    flipped = bool(torch.linalg.det(m) < 0)
+
+    def points(xy: Tensor) -> Tensor:  # positions
+        return (xy.double() @ m.T + t).to(xy.dtype)
+
+    def vectors(xy: Tensor) -> Tensor:  # directions, velocities, offsets
+        return (xy.double() @ m.T).to(xy.dtype)
+
+    out = dict(frame)
+    out["cam_to_ego"] = (a @ frame["cam_to_ego"].double()).to(frame["cam_to_ego"].dtype)
+    out["ego_to_global"] = (frame["ego_to_global"].double() @ torch.linalg.inv(a)).to(frame["ego_to_global"].dtype)
+    can = frame["can_bus"].clone()
+    for x, y in (("velocity_x", "velocity_y"), ("accel_x", "accel_y")):
+        can[[_CAN[x], _CAN[y]]] = vectors(can[[_CAN[x], _CAN[y]]][None])[0]
+    if flipped:
+        can[[_CAN["yaw_rate"], _CAN["steering"]]] *= -1
+        command = frame["command"]
+        out["command"] = torch.where(command == 0, 1, torch.where(command == 1, 0, command)).to(command.dtype)
+    out["can_bus"] = can
+
+    boxes = targets.boxes.clone()
+    boxes[:, :2] = points(boxes[:, :2])
+    heading = vectors(torch.stack([boxes[:, 7], boxes[:, 6]], dim=-1))  # (cos, sin)
+    boxes[:, 6], boxes[:, 7] = heading[:, 1], heading[:, 0]
+    boxes[:, 8:10] = vectors(boxes[:, 8:10])
+    moved = FrameTargets(
+        boxes=boxes,
+        labels=targets.labels,
+        motion=vectors(targets.motion),
+        motion_valid=targets.motion_valid,
+        map_points=points(targets.map_points),
+        map_labels=targets.map_labels,
+        ego_future=points(targets.ego_future),
+        ego_future_valid=targets.ego_future_valid,
+        depth=targets.depth,
+    )
+    return out, moved
+
+
+def augment_batch(batch: dict, augmentation: GlobalAugmentation, generator: torch.Generator) -> dict:
+    """``augment`` each row of a collated batch with its own random transform."""
+    frames, targets = [], []
+    for b, item_targets in enumerate(batch["targets"]):
+        frame = {k: v[b] for k, v in batch["frame"].items()}
+        frame, moved = augment(frame, FrameTargets.from_item(item_targets), augmentation.sample(generator))
+        frames.append(frame)
+        targets.append(moved)
+    stacked = {k: torch.stack([f[k] for f in frames]) for k in batch["frame"]}
+    return {**batch, "frame": stacked, "targets": targets}
 
 
 # --- pieces of the loop --------------------------------------------------------------------
@@ -276,6 +377,10 @@ class Trainer:
         """One optimiser step on one batch of stream frames: (loss, terms, gradient norm); under
         torchrun the loss and terms are the mean over the processes."""
         options = self.options
+        if options.augment:
+            # seeded by step and process, so that a resumed run draws the same transforms
+            generator = torch.Generator().manual_seed(options.seed * 1_000_003 + self.step * 101 + self.rank)
+            batch = augment_batch(batch, GlobalAugmentation(), generator)
         first = torch.tensor([m["first_in_scene"] for m in batch["meta"]])
         initial = self.model.initial_state(len(first), self.device)
         state = reset_streams(self.state, initial, first)
