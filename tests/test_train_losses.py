@@ -294,3 +294,26 @@ def test_every_block_counts():
     _, one_block = loss_terms(out, targets)
     _, two_blocks = loss_terms(prefixed, targets, cfg=two)
     assert two_blocks["plan_reg"] == pytest.approx(2 * one_block["plan_reg"])
+
+
+def test_a_frame_without_ground_truth_costs_only_its_background():
+    empty = FrameTargets(
+        boxes=torch.zeros(0, 10),
+        labels=torch.zeros(0, dtype=torch.long),
+        motion=torch.zeros(0, STEPS, 2),
+        motion_valid=torch.zeros(0, STEPS, dtype=torch.bool),
+        map_points=torch.zeros(0, 20, 2),
+        map_labels=torch.zeros(0, dtype=torch.long),
+        ego_future=torch.zeros(T, 2),
+        ego_future_valid=torch.zeros(T, dtype=torch.bool),  # the scene's last frame: no future
+        depth=torch.zeros(CFG.num_cameras, CFG.image_height, CFG.image_width),  # no depth anywhere
+    )
+    out = perfect_outputs([make_targets(0)])
+    out["agent_logits"][:] = 0.0  # unsure everywhere: background focal loss > 0
+    out["depth_logits"] = torch.zeros(1, CFG.num_cameras, CFG.depth_bins, CFG.feature_height, CFG.feature_width)
+    out = {k: v.requires_grad_(True) for k, v in out.items()}
+    total, terms = DriveMambaLoss(CFG)(out, [empty])
+    assert torch.isfinite(total) and terms["det_cls"] > 0
+    assert all(float(terms[name]) == 0.0 for name in TERMS if name not in ("det_cls", "map_cls"))
+    total.backward()
+    assert torch.isfinite(out["agent_logits"].grad).all() and out["agent_logits"].grad.abs().sum() > 0
