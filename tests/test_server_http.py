@@ -1,0 +1,352 @@
+"""The REST server as a real uvicorn process on 127.0.0.1, against the runtime run in-process.
+
+One server for the module (``python -m drivemamba.server --variant test``, random weights from
+seed 0, a bearer token, a 1 MiB body limit, short idle and gap limits); the reference is the
+same model built in this process by the same loader, stepped one stream at a time, batch 1.
+Images travel as PNG, so the pixels the server decodes are the ones the reference sees.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from drivemamba.data.rig import camera_rig
+from drivemamba.server.models import load_runtime
+from drivemamba.server.settings import ServerSettings
+
+TOKEN = "test-token"
+IDLE_TIMEOUT_S = 4.0
+MAX_GAP_S = 2.0
+MAX_JUMP_M = 20.0
+ATOL = 1e-4
+ALL = {"score_threshold": 0.0, "top_k": 1000}  # every query, so that each can be compared
+
+
+# --- the server and the reference ---------------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    port = free_port()
+    log_path = Path(tmp_path_factory.mktemp("server")) / "server.log"
+    flags = {
+        "--variant": "test",
+        "--seed": "0",
+        "--port": str(port),
+        "--threads": "1",
+        "--token": TOKEN,
+        "--max-body-mb": "1",
+        "--idle-timeout-s": str(IDLE_TIMEOUT_S),
+        "--max-time-gap-s": str(MAX_GAP_S),
+        "--max-pose-jump-m": str(MAX_JUMP_M),
+        "--max-batch": "4",
+        "--max-queue-delay-ms": "50",
+        "--warmup-frames": "1",
+    }
+    command = [sys.executable, "-m", "drivemamba.server", *[x for kv in flags.items() for x in kv]]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DRIVEMAMBA_")}
+    with open(log_path, "w") as log:
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            assert process.poll() is None, f"the server exited:\n{log_path.read_text()[-3000:]}"
+            assert time.monotonic() < deadline, f"the server never got ready:\n{log_path.read_text()[-3000:]}"
+            try:
+                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            time.sleep(0.3)
+        yield base
+    finally:
+        process.terminate()
+        try:
+            code = process.wait(30)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            code = process.wait()
+    # uvicorn re-raises the SIGTERM it handled, once the app has shut down
+    assert code in (0, -15) and "Application shutdown complete" in log_path.read_text(), log_path.read_text()[-3000:]
+
+
+@pytest.fixture(scope="module")
+def runtime():
+    return load_runtime(ServerSettings(variant="test", seed=0))
+
+
+def client(base: str) -> httpx.Client:
+    return httpx.Client(base_url=base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=60)
+
+
+# --- frames -------------------------------------------------------------------------------------
+
+
+def rig(width: int, height: int) -> dict:
+    cameras = camera_rig(width, height)
+    return {
+        "cameras": {c.name: {"intrinsics": c.intrinsics.tolist(), "cam_to_ego": c.cam_to_ego.tolist()} for c in cameras}
+    }
+
+
+def png(rgb: np.ndarray) -> bytes:
+    return cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))[1].tobytes()
+
+
+def drive(cfg, seed: int, n: int, start: float = 100.0, jumps: dict[int, float] | None = None) -> list[dict]:
+    """``n`` frames of a stream: random images (HWC RGB), a pose moving 3 m per 0.5 s, CAN bus, command."""
+    rng = np.random.default_rng(seed)
+    yaw, origin = rng.uniform(0, 2 * np.pi), rng.uniform(-100, 100, 2)
+    heading = np.array([np.cos(yaw), np.sin(yaw)])
+    frames, offset = [], 0.0
+    for k in range(n):
+        offset += (jumps or {}).get(k, 0.0)
+        pose = np.eye(4)
+        pose[:2, :2] = [[heading[0], -heading[1]], [heading[1], heading[0]]]
+        pose[:2, 3] = origin + (3.0 * k + offset) * heading
+        meta = {
+            "timestamp": start + 0.5 * k,
+            "ego_to_global": pose.tolist(),
+            "can_bus": [6.0, 6.0, 0.0, 0.1, 0.0, 0.01, 0.0],
+            "command": int(k % 3),
+        }
+        images = rng.integers(0, 256, (len(cfg.cameras), cfg.image_height, cfg.image_width, 3), dtype=np.uint8)
+        frames.append({"images": images, "meta": meta})
+    return frames
+
+
+def parts(cfg, frame: dict, meta: dict | None = None) -> dict:
+    files = {cam: (f"{cam}.png", png(frame["images"][i]), "image/png") for i, cam in enumerate(cfg.cameras)}
+    return files | {"meta": (None, json.dumps(meta or frame["meta"]))}
+
+
+def reference(runtime, frames: list[dict], resets: set[int] = frozenset()) -> list[dict]:
+    """The outputs of the runtime alone on one stream (its memory emptied at frame 0 and at ``resets``)."""
+    cfg = runtime.config
+    cameras = {c.name: c for c in camera_rig(cfg.image_width, cfg.image_height)}
+    intrinsics = np.stack([cameras[c].intrinsics for c in cfg.cameras]).astype(np.float32)[None]
+    cam_to_ego = np.stack([cameras[c].cam_to_ego for c in cfg.cameras]).astype(np.float32)[None]
+    outputs, state, last = [], None, None
+    for k, frame in enumerate(frames):
+        meta = frame["meta"]
+        fresh = k == 0 or k in resets
+        state = runtime.initial_state(1) if fresh else state
+        model_frame = {
+            "images": frame["images"].transpose(0, 3, 1, 2)[None],
+            "intrinsics": intrinsics,
+            "cam_to_ego": cam_to_ego,
+            "ego_to_global": np.asarray(meta["ego_to_global"], np.float32)[None],
+            "time_delta": np.array([0.0 if fresh else meta["timestamp"] - last], np.float32),
+            "can_bus": np.asarray(meta["can_bus"], np.float32)[None],
+            "command": np.array([meta["command"]], np.int64),
+        }
+        out, state = runtime.step(model_frame, state)
+        outputs.append({k: v[0] for k, v in out.items()})
+        last = meta["timestamp"]
+    return outputs
+
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1 / (1 + np.exp(-x.astype(np.float64)))
+
+
+def assert_answer_matches(answer: dict, out: dict, cfg) -> None:
+    """Every detection, forecast, map element and the plan of an answer against raw outputs."""
+    close = lambda got, want: np.testing.assert_allclose(np.asarray(got), want, atol=ATOL, rtol=0)  # noqa: E731
+    assert sorted(d["query"] for d in answer["detections"]) == list(range(cfg.num_agent_queries))
+    probabilities = np.exp(out["motion_logits"] - out["motion_logits"].max(-1, keepdims=True))
+    probabilities /= probabilities.sum(-1, keepdims=True)
+    for d in answer["detections"]:
+        q, box = d["query"], out["boxes"][d["query"]]
+        close(d["center"], box[:3])
+        close(d["size"], box[3:6])
+        close(d["velocity"], box[8:10])
+        close([np.sin(d["yaw"]), np.cos(d["yaw"])], box[6:8] / np.hypot(*box[6:8]))
+        close(d["score"], sigmoid(out["agent_logits"][q]).max())
+        assert d["label"] == cfg.detection_classes[int(out["agent_logits"][q].argmax())]
+        for f in d["forecast"]:
+            close(f["probability"], probabilities[q, f["mode"]])
+            close(f["trajectory"], out["motion"][q, f["mode"]] + box[:2])
+    assert sorted(m["query"] for m in answer["map"]) == list(range(cfg.num_map_instances))
+    for m in answer["map"]:
+        close(m["points"], out["map_points"][m["query"]])
+        close(m["score"], sigmoid(out["map_logits"][m["query"]]).max())
+    close(answer["plan"]["trajectory"], out["plan_commanded"])
+
+
+def post(http: httpx.Client, stream_id: str, files: dict, params: dict = ALL) -> httpx.Response:
+    return http.post(f"/v1/streams/{stream_id}/frames", files=files, params=params)
+
+
+def assert_error(response: httpx.Response, status: int, code: str | None = None) -> dict:
+    assert response.status_code == status, response.text
+    error = response.json()["error"]
+    assert set(error) >= {"code", "message"} and error["message"]
+    if code is not None:
+        assert error["code"] == code, error
+    return error
+
+
+# --- the tests ----------------------------------------------------------------------------------
+
+
+def test_three_interleaved_streams_get_what_the_runtime_gives_each_alone(server, runtime):
+    cfg = runtime.config
+    streams = {f"veh-{i}": drive(cfg, seed=i, n=4, start=1_700_000_000.0 + 7 * i) for i in range(3)}
+
+    def run(stream_id: str) -> list[dict]:
+        with client(server) as http:
+            assert http.put(f"/v1/streams/{stream_id}", json=rig(cfg.image_width, cfg.image_height)).status_code == 201
+            answers = []
+            for frame in streams[stream_id]:
+                response = post(http, stream_id, parts(cfg, frame))
+                assert response.status_code == 200, response.text
+                answers.append(response.json())
+            return answers
+
+    with ThreadPoolExecutor(3) as pool:
+        answers = dict(zip(streams, pool.map(run, streams), strict=True))
+    for stream_id, frames in streams.items():
+        for k, (answer, out) in enumerate(zip(answers[stream_id], reference(runtime, frames), strict=True)):
+            assert (answer["stream_id"], answer["frame_index"]) == (stream_id, k)
+            assert answer["memory"] == {
+                "frames": min(k, cfg.memory_frames),
+                "reset": k == 0,
+                "reason": "new" if k == 0 else None,
+            }
+            assert_answer_matches(answer, out, cfg)
+    timing = answers["veh-0"][-1]["timing_ms"]
+    assert (
+        set(timing) == {"decode", "queue", "inference", "postprocess", "total"}
+        and timing["total"] >= timing["inference"]
+    )
+    assert max(a["batch_size"] for frames in answers.values() for a in frames) > 1  # the streams shared steps
+
+
+def test_bad_frames_are_refused_and_leave_the_memory_as_it_was(server, runtime):
+    cfg = runtime.config
+    frames = drive(cfg, seed=10, n=3)
+    good = frames[1]
+    with client(server) as http:
+        assert http.put("/v1/streams/veh-bad", json=rig(cfg.image_width, cfg.image_height)).status_code == 201
+        answers = [post(http, "veh-bad", parts(cfg, frames[0])).json(), post(http, "veh-bad", parts(cfg, good)).json()]
+
+        later = good["meta"] | {"timestamp": good["meta"]["timestamp"] + 0.25}
+        nan_pose = json.dumps(later | {"ego_to_global": [[float("nan")] * 4, *later["ego_to_global"][1:]]})
+        reflected = later | {"ego_to_global": [[-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}
+        files = parts(cfg, frames[2], later)
+        small = np.zeros((16, 16, 3), np.uint8)
+        refused = [
+            (parts(cfg, frames[2]) | {"meta": (None, json.dumps(good["meta"]))}, 409, "out_of_order"),
+            (parts(cfg, frames[2], frames[0]["meta"]), 409, "out_of_order"),
+            (files | {"CAM_BACK": ("b.png", png(frames[2]["images"][3])[:200], "image/png")}, 422, "corrupt_image"),
+            (files | {"CAM_BACK": ("b.gif", b"GIF89a" + bytes(64), "image/gif")}, 415, "unsupported_media_type"),
+            (files | {"CAM_BACK": ("b.png", png(small), "image/png")}, 422, "image_size"),
+            ({k: v for k, v in files.items() if k != "CAM_FRONT"}, 422, "camera_set"),
+            (files | {"CAM_ROOF": ("r.png", png(small), "image/png")}, 422, "camera_set"),
+            (files | {"meta": (None, nan_pose)}, 422, "invalid_meta"),
+            (files | {"meta": (None, json.dumps(reflected))}, 422, "invalid_meta"),
+            (files | {"meta": (None, json.dumps(later | {"timestamp": float("inf")}))}, 422, "invalid_meta"),
+            ({k: v for k, v in files.items() if k != "meta"}, 422, "missing_meta"),
+        ]
+        for request_files, status, code in refused:
+            assert_error(post(http, "veh-bad", request_files), status, code)
+        assert_error(http.post("/v1/streams/veh-bad/frames", json=later), 415, "unsupported_media_type")
+        assert_error(post(http, "veh-nobody", files), 404, "not_found")
+        assert_error(post(http, "veh-bad", files, params={"top_k": -1}), 422, "invalid_request")
+
+        stream = http.get("/v1/streams/veh-bad").json()
+        assert (stream["frames"], stream["last_timestamp"]) == (2, good["meta"]["timestamp"])
+        answers.append(post(http, "veh-bad", parts(cfg, frames[2])).json())
+    for answer, out in zip(answers, reference(runtime, frames), strict=True):
+        assert_answer_matches(answer, out, cfg)
+
+
+def test_a_time_gap_or_a_pose_jump_starts_from_empty_memory(server, runtime):
+    cfg = runtime.config
+    frames = drive(cfg, seed=20, n=4, jumps={3: 2 * MAX_JUMP_M})
+    frames[2]["meta"]["timestamp"] += 2 * MAX_GAP_S  # a gap before frame 2 (and frame 3 follows 0.5 s later)
+    frames[3]["meta"]["timestamp"] += 2 * MAX_GAP_S
+    with client(server) as http:
+        http.put("/v1/streams/veh-gap", json=rig(cfg.image_width, cfg.image_height))
+        answers = [post(http, "veh-gap", parts(cfg, frame)).json() for frame in frames]
+    assert [a["memory"]["reason"] for a in answers] == ["new", None, "time_gap", "pose_jump"]
+    assert [a["memory"]["frames"] for a in answers] == [0, 1, 0, 0]
+    for answer, out in zip(answers, reference(runtime, frames, resets={2, 3}), strict=True):
+        assert_answer_matches(answer, out, cfg)
+
+
+def test_an_idle_stream_expires_and_answers_with_reset(server, runtime):
+    cfg = runtime.config
+    frames = drive(cfg, seed=30, n=2)
+    with client(server) as http:
+        http.put("/v1/streams/veh-idle", json=rig(cfg.image_width, cfg.image_height))
+        assert post(http, "veh-idle", parts(cfg, frames[0])).json()["memory"]["reset"]
+        time.sleep(IDLE_TIMEOUT_S + 1)
+        stream = http.get("/v1/streams/veh-idle").json()
+        assert stream["expired"] and stream["memory_bytes"] == 0
+        answer = post(http, "veh-idle", parts(cfg, frames[1]), params={"top_k": 3}).json()
+    assert answer["memory"] == {"frames": 0, "reset": True, "reason": "expired"}
+    assert len(answer["detections"]) <= 3
+
+
+def test_limits_token_request_ids_streams_and_metrics(server):
+    with client(server) as http:
+        oversize = b"x" * (1024 * 1024 + 4096)
+        error = assert_error(http.post("/v1/streams/veh-0/frames", content=oversize), 413, "body_too_large")
+        head = b'--x\r\nContent-Disposition: form-data; name="CAM_FRONT"; filename="f.png"\r\n\r\n'
+        chunks = (head if i == 0 else b"x" * 65536 for i in range(20))  # no Content-Length: cut off while it streams
+        response = http.post(
+            "/v1/streams/veh-0/frames", content=chunks, headers={"Content-Type": "multipart/form-data; boundary=x"}
+        )
+        assert_error(response, 413, "body_too_large")
+
+        response = http.get("/v1/streams/nobody", headers={"X-Request-ID": "req-42"})
+        assert response.headers["X-Request-ID"] == "req-42"
+        assert assert_error(response, 404, "not_found")["request_id"] == "req-42"
+        assert error["request_id"]
+
+        for stream_id in ("veh-a", "veh-b"):
+            assert http.put(f"/v1/streams/{stream_id}", json=rig(160, 64)).status_code == 201
+        assert http.put("/v1/streams/veh-b", json=rig(160, 64)).status_code == 200  # registered again: a reset
+        listed = http.get("/v1/streams").json()
+        assert {"veh-a", "veh-b"} <= {s["stream_id"] for s in listed["streams"]}
+        assert http.delete("/v1/streams/veh-b").status_code == 204
+        assert_error(http.get("/v1/streams/veh-b"), 404)
+        assert_error(http.put("/v1/streams/bad id!", json={"cameras": {}}), 422)
+        assert_error(http.put("/v1/streams/veh-x", json={"cameras": {}}), 422, "camera_set")
+        assert http.get("/openapi.json").status_code == 200
+
+        metrics = http.get("/metrics").text
+        for line in (
+            "# TYPE drivemamba_stage_seconds histogram",
+            "# TYPE drivemamba_batch_size histogram",
+            "# TYPE drivemamba_stream_resets_total counter",
+            "drivemamba_streams ",
+            'drivemamba_requests_total{method="GET",route="/v1/streams/{stream_id}",status="404"}',
+        ):
+            assert line in metrics
+
+    assert_error(httpx.get(f"{server}/v1/streams"), 401, "unauthorized")
+    assert_error(httpx.get(f"{server}/metrics", headers={"Authorization": "Bearer wrong"}), 401)
+    assert httpx.get(f"{server}/healthz").json()["status"] == "ok"
+    assert httpx.get(f"{server}/readyz").json()["status"] == "ready"
