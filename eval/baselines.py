@@ -18,6 +18,7 @@ pedestrian) they collide. ``python -m drivemamba.eval.baselines --root DIR`` pri
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ from drivemamba.eval.metrics import (
 PLAN_STEPS = 6
 PAST_STEPS = 4  # 2 s of history at 0.5 s
 STEP_S = 0.5
+EVENT_WINDOW_S = (-0.5, 4.0)  # the keyframes from just before a scripted event to 4 s after it
 SPEED, VX, VY, AX, AY, YAW_RATE, STEERING = range(7)
 
 
@@ -50,6 +52,7 @@ class PlanningSample:
     future_valid: np.ndarray  # [6]
     obstacles: Obstacles
     motion: MotionSample  # ground-truth boxes as predictions' centres, for the motion baseline
+    in_event: bool = False  # within EVENT_WINDOW_S of a scripted event of its scene
 
 
 def _obstacles(targets: dict) -> Obstacles:
@@ -69,10 +72,21 @@ def load_samples(dataset) -> list[PlanningSample]:
     """One PlanningSample per keyframe of a DriveLogDataset (its images are not used)."""
     from drivemamba.data.dataset import DETECTION_CLASSES
 
+    events_path = dataset.dataroot / dataset.version / "events.json"
+    events = json.loads(events_path.read_text()) if events_path.exists() else {}
+    scene_start: dict[str, float] = {}
     samples = []
     for index in range(len(dataset)):
         item = dataset.item_without_images(index)
         frame, targets = item["frame"], item["targets"]
+        meta = item["meta"]
+        scene_start.setdefault(meta["scene_name"], meta["timestamp"])
+        event = events.get(meta["scene_name"], {})
+        in_event = bool(event.get("happened") and event.get("event_time_s") is not None) and (
+            EVENT_WINDOW_S[0]
+            <= meta["timestamp"] - scene_start[meta["scene_name"]] - event["event_time_s"]
+            <= EVENT_WINDOW_S[1]
+        )
         world_from_ego = frame["ego_to_global"].numpy().astype(np.float64)
         past = np.zeros((PAST_STEPS, 2))
         token = item["meta"]["sample_token"]
@@ -102,6 +116,7 @@ def load_samples(dataset) -> list[PlanningSample]:
                     gt_futures=futures,
                     gt_valid=targets["motion_valid"].numpy(),
                 ),
+                in_event=in_event,
             )
         )
     return samples
@@ -186,25 +201,40 @@ def baseline_table(root: str, version: str | None = None, epochs: int = 300, see
     train, val = load_samples(train_set), load_samples(val_set)
     gt = np.stack([s.future for s in val])
     predict = train_ad_mlp(train, epochs=epochs, seed=seed)
-    table = {
-        "expert (GT)": score_plan(gt, val),
-        "constant velocity": score_plan(constant_velocity_plan(val), val),
-        "AD-MLP": score_plan(predict(val), val),
-    }
+    plans = {"expert (GT)": gt, "constant velocity": constant_velocity_plan(val), "AD-MLP": predict(val)}
+    table = {name: score_plan(plan, val) for name, plan in plans.items()}
+    event_rows = [i for i, s in enumerate(val) if s.in_event]
+    events = {
+        name: score_plan(plan[event_rows], [val[i] for i in event_rows]) for name, plan in plans.items()
+    } if event_rows else {}  # fmt: skip
     motion = motion_metrics([s.motion for s in val])
-    return {"planning": table, "motion_constant_velocity": motion, "train_samples": len(train), "val_samples": len(val)}
+    return {
+        "planning": table,
+        "planning_events": events,
+        "motion_constant_velocity": motion,
+        "train_samples": len(train),
+        "val_samples": len(val),
+        "event_samples": len(event_rows),
+    }
 
 
 def format_table(result: dict) -> str:
     columns = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg")
     lines = [f"{'method':<20}" + "".join(f"{c:>9}" for c in columns)]
-    for name, scores in result["planning"].items():
-        cells = [f"{scores[c]:9.3f}" if c.startswith("L2") else f"{100 * scores[c]:8.2f}%" for c in columns]
-        lines.append(f"{name:<20}" + "".join(cells))
+    for title, key in (("all evaluation samples", "planning"), ("samples around scripted events", "planning_events")):
+        if not result.get(key):
+            continue
+        lines.append(f"-- {title}")
+        for name, scores in result[key].items():
+            cells = [f"{scores[c]:9.3f}" if c.startswith("L2") else f"{100 * scores[c]:8.2f}%" for c in columns]
+            lines.append(f"{name:<20}" + "".join(cells))
     m = result["motion_constant_velocity"]
     lines.append(f"motion, constant velocity on GT boxes: minADE {m['minADE']:.3f} m, minFDE {m['minFDE']:.3f} m, "
                  f"MR {100 * m['MR']:.1f}% over {m['num_matched']} vehicles")  # fmt: skip
-    lines.append(f"({result['train_samples']} training samples, {result['val_samples']} evaluation samples)")
+    lines.append(
+        f"({result['train_samples']} training samples, {result['val_samples']} evaluation samples, "
+        f"{result['event_samples']} of them around events)"
+    )
     return "\n".join(lines)
 
 

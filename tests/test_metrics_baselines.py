@@ -68,6 +68,8 @@ def test_the_baseline_table_on_a_generated_folder(tmp_path, capsys):
     assert planning["expert (GT)"]["L2_avg"] == 0.0 and planning["expert (GT)"]["col_avg"] == 0.0
     assert planning["constant velocity"]["L2_avg"] > 0.0
     assert result["motion_constant_velocity"]["num_matched"] > 0
+    assert 0 < result["event_samples"] <= result["val_samples"]  # the val scene has an event at 1-1.5 s
+    assert set(result["planning_events"]) == set(planning)
     text = format_table(result)
     assert "AD-MLP" in text and "constant velocity" in text
     assert main(["--root", str(tmp_path), "--epochs", "2"]) == 0
