@@ -94,8 +94,8 @@ class DriveMambaConfig:
             raise ValueError(f"spatial_scan must be one of {SPATIAL_SCANS}, got {self.spatial_scan!r}")
         if self.temporal_scan not in TEMPORAL_SCANS:
             raise ValueError(f"temporal_scan must be one of {TEMPORAL_SCANS}, got {self.temporal_scan!r}")
-        if self.backbone not in BACKBONES:
-            raise ValueError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
+        if self.backbone not in BACKBONES and not self.backbone.startswith("timm:"):
+            raise ValueError(f"backbone must be one of {BACKBONES} or 'timm:<model name>', got {self.backbone!r}")
         if self.image_height % 32 or self.image_width % 32:
             raise ValueError("image height and width must be multiples of 32")
         if self.memory_topk > self.num_agent_queries:
@@ -156,10 +156,12 @@ VARIANTS: dict[str, dict] = {
     "small": dict(num_layers=6, embed_dim=256, backbone="resnet50", image_height=384, image_width=1056),
     "base": dict(num_layers=6, embed_dim=512, backbone="vim_b16", image_height=384, image_width=1056),
     "large": dict(num_layers=12, embed_dim=768, backbone="vit_l16", image_height=512, image_width=1408),
+    # nano: the embedded default; MobileNetV3-Small keeps the backbone ~13x cheaper than
+    # ResNet-18 on the CPU and the whole model a few MB.
     "nano": dict(
         num_layers=2,
         embed_dim=128,
-        backbone="resnet18",
+        backbone="timm:mobilenetv3_small_100",
         image_height=128,
         image_width=352,
         num_agent_queries=300,

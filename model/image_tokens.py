@@ -1,8 +1,10 @@
 """Image tokenisation: backbone, neck to stride-16 tokens of width C, the depth branch, and each
 sensor token's 3D point P = R K^-1 [u d, v d, d] + t (camera to ego; paper, Sec. 3.2).
 
-Backbones come from torchvision (no pretrained weights are downloaded, ever): ResNet-18/34/50/101
-take layers 3 and 4 (strides 16 and 32) into a two-level FPN-style neck; ViT-L/16 is built
+Backbones come from torchvision and timm (no pretrained weights are downloaded, ever):
+ResNet-18/34/50/101 (torchvision) and any timm model with stride-16 and stride-32 features
+(``timm:mobilenetv3_small_100`` for the CPU default) feed layers at strides 16 and 32 into a
+two-level FPN-style neck; ViT-L/16 is built
 from torchvision's ViT encoder for the non-square grid of the camera images. VMamba-B/16 is not
 available as a maintained package; ``vim_b16`` stands in for it: a Vision-Mamba-style backbone
 of 24 bidirectional Mamba blocks of width 768 on 16 x 16 patches (about VMamba-B's 89M
@@ -45,6 +47,23 @@ class ResNetFeatures(nn.Module):
         return [c4, self.layer4(c4)]
 
 
+class TimmFeatures(nn.Module):
+    """A timm model's stride-16 and stride-32 feature maps (``backbone = "timm:<name>"``), for
+    the small CPU backbones torchvision lacks (MobileNetV3, RegNet); created without weights."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__()
+        import timm
+
+        self.net = timm.create_model(name, pretrained=False, features_only=True, out_indices=(3, 4))
+        if self.net.feature_info.reduction() != [16, 32]:
+            raise ValueError(f"timm:{name} does not give stride-16 and stride-32 features")
+        self.channels = tuple(self.net.feature_info.channels())
+
+    def forward(self, images: Tensor) -> list[Tensor]:
+        return self.net(images)
+
+
 class PatchBackbone(nn.Module):
     """A plain stride-16 backbone: patch embedding, learned positions, then blocks (ViT or Vim)."""
 
@@ -84,6 +103,8 @@ class ImageTokenizer(nn.Module):
         c = cfg.embed_dim
         if cfg.backbone.startswith("resnet"):
             self.backbone = ResNetFeatures(cfg.backbone)
+        elif cfg.backbone.startswith("timm:"):
+            self.backbone = TimmFeatures(cfg.backbone.removeprefix("timm:"))
         else:
             self.backbone = PatchBackbone(cfg.backbone, (cfg.feature_height, cfg.feature_width))
         self.lateral = nn.ModuleList([nn.Conv2d(ch, c, 1) for ch in self.backbone.channels])
