@@ -18,6 +18,7 @@ from drivemamba import __version__
 # The packages whose commands.py adds sub-commands, in the order --help lists them.
 COMMAND_MODULES = (
     "drivemamba.data.commands",
+    "drivemamba.train.commands",
     "drivemamba.export.commands",
     "drivemamba.bench.commands",
 )

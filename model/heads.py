@@ -13,6 +13,12 @@ from torch import Tensor, nn
 
 from drivemamba.model.config import DriveMambaConfig
 
+# Output units of the regressions whose targets run to tens of metres: a head's raw outputs are
+# O(1), so per-step offsets are predicted in units of 5 m (a 0.5 s step at 10 m/s) and
+# velocities in units of 10 m/s; learning them in raw metres from a near-zero start is slow.
+STEP_SCALE = 5.0
+VELOCITY_SCALE = 10.0
+
 
 def mlp_head(dim: int, out: int) -> nn.Sequential:
     return nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, out))
@@ -57,6 +63,7 @@ class TaskHeads(nn.Module):
         with torch.no_grad():
             self.det_reg[-1].bias.copy_(torch.tensor([0, 0, -1.0, 0.6, 1.4, 0.4, 0, 1.0, 0, 0]))
             self.det_cls[-1].bias.fill_(-4.6)  # focal-loss prior: sigmoid = 0.01
+            self.map_cls[-1].bias.fill_(-4.6)
 
     def forward(
         self,
@@ -82,12 +89,13 @@ class TaskHeads(nn.Module):
         )
         size = reg[..., 3:6].clamp(max=4.0).exp()
         yaw = torch.nn.functional.normalize(reg[..., 6:8], dim=-1, eps=1e-6)
-        boxes = torch.cat([centre, reg[..., 2:3], size, yaw, reg[..., 8:10]], dim=-1)
+        velocity = reg[..., 8:10] * VELOCITY_SCALE
+        boxes = torch.cat([centre, reg[..., 2:3], size, yaw, velocity], dim=-1)
         agent_logits = self.det_cls(agents)
 
         # motion: agent query + mode embedding -> per-step offsets, cumulated, relative to the centre
         modes = agents.unsqueeze(2) + self.mode_embedding.weight  # [B, Na, M, C]
-        steps = self.motion_reg(modes).view(batch, agents.shape[1], cfg.motion_modes, cfg.motion_steps, 2)
+        steps = self.motion_reg(modes).view(batch, agents.shape[1], cfg.motion_modes, cfg.motion_steps, 2) * STEP_SCALE
         motion = steps.cumsum(dim=3)
         motion_logits = self.motion_cls(modes).squeeze(-1)
 
@@ -101,7 +109,7 @@ class TaskHeads(nn.Module):
 
         # planning: waypoint tokens (with the ego query) -> per-step offsets for each command,
         # summed over time and added to the previous block's plan
-        offsets = self.plan_reg(waypoints + ego).view(batch, -1, cfg.num_commands, 2).transpose(1, 2)
+        offsets = self.plan_reg(waypoints + ego).view(batch, -1, cfg.num_commands, 2).transpose(1, 2) * STEP_SCALE
         plan = plan_ref + offsets.cumsum(dim=2)  # [B, n_commands, Tw, 2]
         index = command.view(batch, 1, 1, 1).expand(-1, 1, *plan.shape[2:])
         plan_commanded = plan.gather(1, index).squeeze(1)
