@@ -54,7 +54,8 @@ from drivemamba.server.settings import ServerSettings
 
 log = logging.getLogger("drivemamba.server")
 
-OPEN_PATHS = frozenset({"/healthz", "/readyz"})
+OPEN_PATHS = frozenset({"/healthz", "/readyz"})  # no bearer token needed
+PROBE_PATHS = OPEN_PATHS | {"/metrics"}  # logged at debug level only
 REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 DRAIN_FACTOR = 8  # an oversize body up to this many times the limit is read and dropped, so the client sees the 413
 StreamId = Annotated[str, Path(pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$", description="the vehicle stream")]
@@ -144,7 +145,8 @@ class RequestContext:
             seconds = time.perf_counter() - started
             self.metrics.requests.labels(scope["method"], route_path, str(status)).inc()
             self.metrics.request_seconds.labels(route_path).observe(seconds)
-            log.info(
+            log.log(
+                logging.DEBUG if scope["path"] in PROBE_PATHS else logging.INFO,
                 "%s %s %d",
                 scope["method"],
                 scope["path"],

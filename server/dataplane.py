@@ -186,7 +186,7 @@ class DataPlane:
     ) -> dict:
         """Decode a frame's images and run it (``started``: ``time.perf_counter()`` at arrival)."""
         runtime, table, _ = self._require_ready()
-        table.get(stream_id)  # 404 before any decoding
+        table.check_order(table.get(stream_id), meta.timestamp)  # 404 and 409 before any decoding (checked again later)
         cfg = runtime.config
         missing = [c for c in cfg.cameras if c not in parts]
         unknown = [name for name in parts if name not in cfg.cameras]

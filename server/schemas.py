@@ -20,6 +20,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 from drivemamba.model.config import COMMANDS
 
 ROTATION_TOLERANCE = 1e-3  # |R^T R - I| and |det R - 1| at most; rigs are often stored to 4-6 digits
+MAX_MAGNITUDE = 1e7  # metres, pixels, CAN bus values: far beyond any real one, and safe in float32
 
 
 def _finite(value: float) -> float:
@@ -28,7 +29,14 @@ def _finite(value: float) -> float:
     return value
 
 
-Finite = Annotated[float, AfterValidator(_finite)]
+def _bounded(value: float) -> float:
+    if not abs(value) <= MAX_MAGNITUDE:
+        raise ValueError(f"must be a finite number within +-{MAX_MAGNITUDE:g}")
+    return value
+
+
+Finite = Annotated[float, AfterValidator(_finite)]  # timestamps: float64 seconds, any epoch
+Bounded = Annotated[float, AfterValidator(_bounded)]  # what the model sees, in float32
 
 
 def _matrix(rows: int, cols: int):
@@ -62,8 +70,8 @@ def _intrinsics(value: list[list[float]]) -> list[list[float]]:
     return value
 
 
-Transform = Annotated[list[list[Finite]], AfterValidator(_matrix(4, 4)), AfterValidator(_rigid_transform)]
-Intrinsics = Annotated[list[list[Finite]], AfterValidator(_matrix(3, 3)), AfterValidator(_intrinsics)]
+Transform = Annotated[list[list[Bounded]], AfterValidator(_matrix(4, 4)), AfterValidator(_rigid_transform)]
+Intrinsics = Annotated[list[list[Bounded]], AfterValidator(_matrix(3, 3)), AfterValidator(_intrinsics)]
 
 
 class _Strict(BaseModel):
@@ -89,7 +97,7 @@ class FrameMeta(_Strict):
 
     timestamp: Finite = Field(description="seconds (float64), increasing within a stream")
     ego_to_global: Transform = Field(description="the ego pose in the world (4x4)")
-    can_bus: list[Finite] | None = Field(
+    can_bus: list[Bounded] | None = Field(
         None, description="speed, velocity_x, velocity_y, accel_x, accel_y, yaw_rate, steering (default zeros)"
     )
     command: int | Literal["right", "left", "straight"] = Field(

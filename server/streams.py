@@ -164,17 +164,22 @@ class StreamTable:
 
     # --- frames -----------------------------------------------------------------------------
 
-    def admit(self, stream: Stream, timestamp: float, ego_to_global: np.ndarray) -> Admission:
-        """Check a frame against the stream (the caller holds ``stream.lock``); changes nothing."""
-        now = self.clock()
-        self._expire_if_idle(stream, now, lock_held=True)
-        stream.last_seen = now
+    def check_order(self, stream: Stream, timestamp: float) -> None:
+        """409 unless ``timestamp`` is after the stream's last frame."""
         last = stream.last_timestamp
         if last is not None and not timestamp > last:
             raise errors.conflict(
                 f"timestamp {timestamp!r} is not after the stream's last frame ({last!r}); frames must come in order",
                 code="out_of_order",
             )
+
+    def admit(self, stream: Stream, timestamp: float, ego_to_global: np.ndarray) -> Admission:
+        """Check a frame against the stream (the caller holds ``stream.lock``); changes nothing."""
+        now = self.clock()
+        self._expire_if_idle(stream, now, lock_held=True)
+        stream.last_seen = now
+        self.check_order(stream, timestamp)
+        last = stream.last_timestamp
         reason = (stream.pending_reset or "new") if stream.state is None else None
         if reason is None and last is not None and timestamp - last > self.max_time_gap_s:
             reason = "time_gap"

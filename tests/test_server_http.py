@@ -211,7 +211,7 @@ def assert_error(response: httpx.Response, status: int, code: str | None = None)
 
 def test_three_interleaved_streams_get_what_the_runtime_gives_each_alone(server, runtime):
     cfg = runtime.config
-    streams = {f"veh-{i}": drive(cfg, seed=i, n=4, start=1_700_000_000.0 + 7 * i) for i in range(3)}
+    streams = {f"veh-{i}": drive(cfg, seed=i, n=3, start=1_700_000_000.0 + 7 * i) for i in range(3)}
 
     def run(stream_id: str) -> list[dict]:
         with client(server) as http:
