@@ -3,9 +3,17 @@
 The format is sniffed from the bytes (not from the part's content type); JPEG goes to
 simplejpeg (libjpeg-turbo, strict: a truncated or damaged file is an error, not a grey patch),
 PNG to OpenCV. Both sizes are read from the header before anything is decoded, so a wrong-size
-or oversized image costs nothing. Measured on this 2-core machine (six cameras, 352 x 128,
-``server/bench_decode.py``): simplejpeg about half of Pillow's time for JPEG, OpenCV about two
-thirds of Pillow's for PNG.
+or oversized image costs nothing.
+
+Measured with ``python -m drivemamba.server.bench_decode`` on this busy 2-core machine (six
+cameras, noisy gradient images, median ms per frame):
+
+| size | JPEG: Pillow | simplejpeg | OpenCV | PNG: Pillow | OpenCV |
+|---|---|---|---|---|---|
+| 160 x 64 | 1.70 | 0.81 | 0.86 | 2.10 | 1.45 |
+| 352 x 128 | 4.69 | 3.38 | 3.49 | 6.53 | 5.59 |
+| 704 x 256 | 15.8 | 13.2 | 13.7 | 23.0 | 21.2 |
+| 1600 x 900 | 131 | 105 | 110 | 190 | 176 |
 
 Errors: not JPEG or PNG -> 415; undecodable, or not the model's size -> 422.
 """

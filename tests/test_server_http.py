@@ -8,12 +8,14 @@ Images travel as PNG, so the pixels the server decodes are the ones the referenc
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -43,25 +45,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
+@contextlib.contextmanager
+def running_server(folder: Path, flags: dict[str, str]) -> Iterator[str]:
+    """``python -m drivemamba.server`` with ``flags`` on a free port, until it is ready; its base URL."""
     port = free_port()
-    log_path = Path(tmp_path_factory.mktemp("server")) / "server.log"
-    flags = {
-        "--variant": "test",
-        "--seed": "0",
-        "--port": str(port),
-        "--threads": "1",
-        "--token": TOKEN,
-        "--max-body-mb": "1",
-        "--idle-timeout-s": str(IDLE_TIMEOUT_S),
-        "--max-time-gap-s": str(MAX_GAP_S),
-        "--max-pose-jump-m": str(MAX_JUMP_M),
-        "--max-batch": "4",
-        "--max-queue-delay-ms": "50",
-        "--warmup-frames": "1",
-    }
-    command = [sys.executable, "-m", "drivemamba.server", *[x for kv in flags.items() for x in kv]]
+    log_path = folder / "server.log"
+    command = [sys.executable, "-m", "drivemamba.server", "--port", str(port), *[x for kv in flags.items() for x in kv]]
     env = {k: v for k, v in os.environ.items() if not k.startswith("DRIVEMAMBA_")}
     with open(log_path, "w") as log:
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
@@ -87,6 +76,25 @@ def server(tmp_path_factory):
             code = process.wait()
     # uvicorn re-raises the SIGTERM it handled, once the app has shut down
     assert code in (0, -15) and "Application shutdown complete" in log_path.read_text(), log_path.read_text()[-3000:]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    flags = {
+        "--variant": "test",
+        "--seed": "0",
+        "--threads": "1",
+        "--token": TOKEN,
+        "--max-body-mb": "1",
+        "--idle-timeout-s": str(IDLE_TIMEOUT_S),
+        "--max-time-gap-s": str(MAX_GAP_S),
+        "--max-pose-jump-m": str(MAX_JUMP_M),
+        "--max-batch": "4",
+        "--max-queue-delay-ms": "50",
+        "--warmup-frames": "1",
+    }
+    with running_server(tmp_path_factory.mktemp("server"), flags) as base:
+        yield base
 
 
 @pytest.fixture(scope="module")
@@ -209,37 +217,55 @@ def assert_error(response: httpx.Response, status: int, code: str | None = None)
 # --- the tests ----------------------------------------------------------------------------------
 
 
-def test_three_interleaved_streams_get_what_the_runtime_gives_each_alone(server, runtime):
+def interleave(base: str, runtime, streams: int, frames: int) -> dict[str, list[dict]]:
+    """Run ``streams`` streams at once over HTTP (one thread each), check every answer against the
+    runtime run alone on each stream, and return the answers."""
     cfg = runtime.config
-    streams = {f"veh-{i}": drive(cfg, seed=i, n=3, start=1_700_000_000.0 + 7 * i) for i in range(3)}
+    drives = {f"veh-{i}": drive(cfg, seed=i, n=frames, start=1_700_000_000.0 + 7 * i) for i in range(streams)}
 
     def run(stream_id: str) -> list[dict]:
-        with client(server) as http:
+        with client(base) as http:
             assert http.put(f"/v1/streams/{stream_id}", json=rig(cfg.image_width, cfg.image_height)).status_code == 201
             answers = []
-            for frame in streams[stream_id]:
+            for frame in drives[stream_id]:
                 response = post(http, stream_id, parts(cfg, frame))
                 assert response.status_code == 200, response.text
                 answers.append(response.json())
             return answers
 
-    with ThreadPoolExecutor(3) as pool:
-        answers = dict(zip(streams, pool.map(run, streams), strict=True))
-    for stream_id, frames in streams.items():
-        for k, (answer, out) in enumerate(zip(answers[stream_id], reference(runtime, frames), strict=True)):
+    with ThreadPoolExecutor(streams) as pool:
+        answers = dict(zip(drives, pool.map(run, drives), strict=True))
+    for stream_id, frames_of_stream in drives.items():
+        for k, (answer, out) in enumerate(zip(answers[stream_id], reference(runtime, frames_of_stream), strict=True)):
             assert (answer["stream_id"], answer["frame_index"]) == (stream_id, k)
-            assert answer["memory"] == {
-                "frames": min(k, cfg.memory_frames),
-                "reset": k == 0,
-                "reason": "new" if k == 0 else None,
-            }
+            memory = {"frames": min(k, cfg.memory_frames), "reset": k == 0, "reason": "new" if k == 0 else None}
+            assert answer["memory"] == memory
             assert_answer_matches(answer, out, cfg)
+    return answers
+
+
+def test_three_interleaved_streams_get_what_the_runtime_gives_each_alone(server, runtime):
+    answers = interleave(server, runtime, streams=3, frames=3)
     timing = answers["veh-0"][-1]["timing_ms"]
-    assert (
-        set(timing) == {"decode", "queue", "inference", "postprocess", "total"}
-        and timing["total"] >= timing["inference"]
-    )
+    assert set(timing) == {"decode", "queue", "inference", "postprocess", "total"}
+    assert timing["total"] >= timing["inference"] > 0
     assert max(a["batch_size"] for frames in answers.values() for a in frames) > 1  # the streams shared steps
+
+
+@pytest.mark.slow
+def test_an_exported_batch_1_graph_serves_streams_one_at_a_time(tmp_path):
+    from drivemamba.export.onnx_export import export_onnx
+    from drivemamba.export.runtime import OnnxRuntime
+
+    model = load_runtime(ServerSettings(variant="test", seed=0)).model
+    path = export_onnx(model, tmp_path / "test.onnx", batch_size=1, model_name="test-onnx")
+    runtime = OnnxRuntime(path, threads=1)
+    flags = {"--onnx": str(path), "--threads": "1", "--token": TOKEN, "--max-batch": "4", "--warmup-frames": "1"}
+    with running_server(tmp_path, flags) as base:
+        answers = interleave(base, runtime, streams=2, frames=3)
+    assert {a["batch_size"] for frames in answers.values() for a in frames} == {1}
+    model_info = answers["veh-0"][0]["model"]
+    assert (model_info["name"], model_info["runtime"]) == ("test-onnx", "onnxruntime")
 
 
 def test_bad_frames_are_refused_and_leave_the_memory_as_it_was(server, runtime):
