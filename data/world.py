@@ -17,7 +17,9 @@ This module owns everything that happens in the world before a camera looks at i
   trajectory and the driving command (VAD's rule) come from its simulated future.
 - Events, scripted so that the ego's own state cannot tell what comes: a lead vehicle braking
   hard, a stopped vehicle in the ego's lane, cones or a barrier closing the ego's lane, a
-  cut-in from the next lane, and crossing traffic (the intersection scenes).
+  cut-in from the next lane, a cut-out (the lead swerves away at the last moment from a
+  stopped vehicle it hid), a pedestrian crossing on a zebra, and crossing traffic (the
+  intersection scenes).
 - The log: per keyframe (2 Hz) the ego state (pose, CAN bus) and every object's box, plus
   the scene's road geometry (lane surfaces) and map lines (divider, boundary) in world
   coordinates.
@@ -60,8 +62,8 @@ EVENTS: tuple[str, ...] = (
 # The scripted events that each scenario's layout admits (crossing traffic comes with the
 # intersection itself), and the cruise speed range of its expert ego in m/s.
 SCENARIO_EVENTS: dict[str, tuple[str, ...]] = {
-    "highway": ("none", "lead_brake", "stopped_vehicle", "obstacle", "cut_in"),
-    "exit": ("none", "lead_brake", "stopped_vehicle", "obstacle", "cut_in"),
+    "highway": ("none", "lead_brake", "stopped_vehicle", "obstacle", "cut_in", "cut_out"),
+    "exit": ("none", "lead_brake", "stopped_vehicle", "obstacle", "cut_in", "cut_out"),
     "merge": ("none", "lead_brake", "stopped_vehicle", "obstacle"),
     "two_way": ("none", "lead_brake", "stopped_vehicle", "obstacle", "pedestrian_crossing"),
     "roundabout": ("none", "lead_brake", "pedestrian_crossing"),
@@ -221,6 +223,9 @@ def _vehicle_classes():
         dm_id = -1
         brake_window: tuple[float, float] | None = None
         brake_decel = 7.0
+        swerve_from = None  # an obstacle to swerve around at the last moment (a cut-out) ...
+        swerve_lane = None  # ... into this lane
+        swerve_time_s = 1.0  # time to reach the obstacle when the swerve starts
         clock: list[float] | None = None  # shared [time] of the world
 
         def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
@@ -234,9 +239,19 @@ def _vehicle_classes():
             return acc
 
         def act(self, action=None) -> None:
+            swerving = self.swerve_from is not None and self.lane_index != self.swerve_lane
+            if swerving and self.target_lane_index != self.swerve_lane:
+                gap = self.lane_distance_to(self.swerve_from) - (self.LENGTH + self.swerve_from.LENGTH) / 2
+                if 0 < gap < self.speed * self.swerve_time_s:
+                    self.target_lane_index = self.swerve_lane
             super().act(action)
             if self.crashed:
                 return
+            if swerving:
+                # It does not slow for what it will swerve around (the lane ahead was cleared of
+                # anything else), and it keeps its speed while it swerves.
+                free = self.acceleration(self, None) if self.target_lane_index != self.swerve_lane else 0.0
+                self.action["acceleration"] = free
             now = self.clock[0] if self.clock else 0.0
             if self.brake_window and self.brake_window[0] <= now < self.brake_window[1]:
                 self.action["acceleration"] = -self.brake_decel
@@ -482,6 +497,36 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
             walker.collidable = False
             walkers.append(walker)
             road.vehicles.append(walker)
+            state["triggered"] = True
+        elif event == "cut_out":
+            # The lead vehicle swerves into the next lane at the last moment and reveals a
+            # stopped vehicle that it hid: the ego's own state says nothing until then.
+            side_lanes = road.network.side_lanes(ego.lane_index)
+            lead_gap = ego.speed * 1.7 + 12.0  # about where the ego's IDM settles behind it
+            stop_at = lead_gap + ego.speed * float(rng.uniform(2.5, 4.0)) + 15.0
+            lead_ahead, stop_ahead = _lane_ahead(road, ego, lead_gap), _lane_ahead(road, ego, stop_at)
+            if not side_lanes or lead_ahead is None or stop_ahead is None:
+                return
+            side = side_lanes[int(rng.integers(len(side_lanes)))]
+            side_lane = road.network.get_lane(side)
+            s_side = side_lane.local_coordinates(stop_ahead[0].position(stop_ahead[1], 0.0))[0]
+            if s_side + 20 > side_lane.length:
+                return
+            _clear_lane_stretch(road, ego, lane, s_ego + 3.0, s_ego + stop_at + 15.0)
+            _clear_lane_stretch(road, ego, side_lane, s_side - 25.0, s_side + 20.0)
+            stop_lane, s_stop = stop_ahead
+            stopped = StoppedVehicle(road, stop_lane.position(s_stop, 0.0), stop_lane.heading_at(s_stop), 0.0)
+            _set_size(stopped, str(rng.choice(["car", "truck"], p=(0.7, 0.3))), rng)
+            stopped.target_speed, stopped.clock, stopped.dm_id = 0.0, clock, next(next_id)
+            lead_lane, s_lead = lead_ahead
+            # It keeps the ego's speed: the ego follows it at its usual gap.
+            lead = TrafficVehicle(road, lead_lane.position(s_lead, 0.0), lead_lane.heading_at(s_lead), ego.speed,
+                                  target_speed=ego.speed, enable_lane_change=False)  # fmt: skip
+            _set_size(lead, str(rng.choice(["car", "truck", "bus"], p=(0.6, 0.25, 0.15))), rng)
+            lead.clock, lead.dm_id = clock, next(next_id)
+            lead.swerve_from, lead.swerve_lane = stopped, side
+            lead.swerve_time_s = float(rng.uniform(0.9, 1.4))
+            road.vehicles += [stopped, lead]
             state["triggered"] = True
         elif event == "cut_in":
             side_lanes = road.network.side_lanes(ego.lane_index)

@@ -131,6 +131,7 @@ def test_people_walk_beside_the_road_not_on_it():
         ("highway", "stopped_vehicle"),
         ("highway", "obstacle"),
         ("highway", "cut_in"),
+        ("highway", "cut_out"),
         ("two_way", "pedestrian_crossing"),
     ],
 )
@@ -152,7 +153,7 @@ def test_events_happen_and_the_expert_copes(scenario, event):
                 if 0 < ahead_x < 80 and abs(ahead_y) < 2.5 and x.track_id in later:
                     braked |= np.linalg.norm(x.velocity) - later[x.track_id] > 4.0
         assert braked
-    if event in ("stopped_vehicle", "obstacle"):
+    if event in ("stopped_vehicle", "obstacle", "cut_out"):
         # Something stands still ahead in the ego's way.
         frame = log.keyframes[int(np.flatnonzero(after)[0]) + 1]
         ahead = [world_to_ego_xy(a.center[:2], frame.ego.position, frame.ego.yaw) for a in frame.agents if not a.moving]
@@ -168,7 +169,22 @@ def test_events_happen_and_the_expert_copes(scenario, event):
         ]
         ahead = [(x, y) for x, y in sides if x > 3.0]
         assert min(y for _, y in ahead) < -2.0 and max(y for _, y in ahead) > 2.0
-    if event in ("stopped_vehicle", "obstacle", "cut_in", "lead_brake", "pedestrian_crossing"):
+    if event == "cut_out":
+        # The vehicle just ahead of the ego when the event starts passes the stopped vehicle
+        # ahead of it in the next lane: it swerved out, revealing it.
+        k = log.keyframes[int(np.flatnonzero(after)[0]) + 1]
+        in_lane = [(world_to_ego_xy(a.center[:2], k.ego.position, k.ego.yaw), a) for a in k.agents]
+        in_lane = [(x, a) for (x, y), a in in_lane if x > 0 and abs(y) < 1.5]
+        lead = min((x, a.track_id) for x, a in in_lane if a.moving)[1]
+        stopped = min((x, a.track_id) for x, a in in_lane if not a.moving)[1]
+        passed = False
+        for k in log.keyframes:
+            agents = {a.track_id: a for a in k.agents}
+            if lead in agents and stopped in agents:
+                x, y = world_to_ego_xy(agents[lead].center[:2], agents[stopped].center[:2], agents[stopped].yaw)
+                passed |= x > 5.0 and abs(y) > 2.5
+        assert passed
+    if event in ("stopped_vehicle", "obstacle", "cut_in", "cut_out", "lead_brake", "pedestrian_crossing"):
         # The expert reacts: it brakes, or it leaves its lane.
         lateral = [
             abs(world_to_ego_xy(k.ego.position, log.keyframes[0].ego.position, log.keyframes[0].ego.yaw)[1])
