@@ -403,7 +403,8 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
     _undo_overlaps(road, rng)
     for obj in road.objects:  # e.g. the block at the end of merge's on-ramp
         _set_size(obj, "barrier", rng)
-        obj.LENGTH, obj.WIDTH = max(obj.LENGTH, 1.0), obj.WIDTH
+        obj.LENGTH = max(obj.LENGTH, 1.0)  # a block, not a thin board: traffic must not clip through it
+        obj.diagonal = math.hypot(obj.LENGTH, obj.WIDTH)
         obj.dm_id = next(next_id)
 
     roadside = 0
