@@ -7,13 +7,14 @@ while it runs, and on shutdown lets the batcher finish the frames in flight.
 Endpoints: ``PUT/GET/DELETE /v1/streams/{id}``, ``GET /v1/streams``, ``POST
 /v1/streams/{id}/frames`` (multipart: one JPEG or PNG file part per camera, named by camera, and
 a JSON ``meta`` part; ``score_threshold`` and ``top_k`` as query parameters), ``GET /v1/model``,
-``/healthz``, ``/readyz``, ``/metrics``, OpenAPI at ``/docs``.
+``/healthz``, ``/readyz``, ``/metrics``, OpenAPI at ``/docs``; and the Open Inference Protocol
+under ``/v2`` (``kserve.py``).
 
 Around every request, ``RequestContext`` (plain ASGI, outermost) gives it an ID (the client's
 ``X-Request-ID`` or a new one, echoed back), refuses a body over the limit with 413 before the
 app reads it, checks the bearer token when one is set (all but ``/healthz`` and ``/readyz``),
 and records the metrics and a JSON log line. Every error is ``{"error": {"code", "message",
-"request_id"}}``.
+"request_id"}}`` (under ``/v2``: the protocol's ``{"error": "message"}``).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from drivemamba import __version__
 from drivemamba.server import errors
 from drivemamba.server.dataplane import DataPlane, Options
+from drivemamba.server.kserve import kserve_router
 from drivemamba.server.metrics import Metrics
 from drivemamba.server.schemas import (
     ErrorBody,
@@ -95,8 +97,14 @@ FRAME_BODY = {
 }
 
 
-def error_response(status: int, code: str, message: str, request_id: str | None, headers=None) -> JSONResponse:
-    body = {"error": {"code": code, "message": message, "request_id": request_id}}
+def error_response(
+    status: int, code: str, message: str, request_id: str | None, headers=None, path: str = ""
+) -> JSONResponse:
+    """The error shape: the design's, or the Open Inference Protocol's (a plain message) under /v2."""
+    if path == "/v2" or path.startswith("/v2/"):
+        body: dict = {"error": message}
+    else:
+        body = {"error": {"code": code, "message": message, "request_id": request_id}}
     return JSONResponse(body, status_code=status, headers={**(headers or {}), "X-Request-ID": request_id or ""})
 
 
@@ -159,16 +167,22 @@ class RequestContext:
             scheme, _, given = headers.get("authorization", "").partition(" ")
             if scheme.lower() != "bearer" or not secrets.compare_digest(given.strip(), self.token):
                 return error_response(
-                    401, "unauthorized", "a bearer token is required", request_id, {"WWW-Authenticate": "Bearer"}
+                    401,
+                    "unauthorized",
+                    "a bearer token is required",
+                    request_id,
+                    {"WWW-Authenticate": "Bearer"},
+                    scope["path"],
                 )
         length = headers.get("content-length")
         if length is not None:
             if not length.isdigit():
-                return error_response(400, "bad_request", "Content-Length is not a number", request_id)
-            if int(length) > self.max_body:
                 return error_response(
-                    413, "body_too_large", f"the body is {length} bytes, the limit {self.max_body}", request_id
+                    400, "bad_request", "Content-Length is not a number", request_id, None, scope["path"]
                 )
+            if int(length) > self.max_body:
+                message = f"the body is {length} bytes, the limit {self.max_body}"
+                return error_response(413, "body_too_large", message, request_id, None, scope["path"])
         return None
 
     async def _drain(self, receive: Receive, length: int) -> None:
@@ -226,6 +240,7 @@ def create_app(
     app.state.plane = plane
     app.add_middleware(RequestContext, settings=settings, metrics=plane.metrics)
     _add_error_handlers(app)
+    app.include_router(kserve_router(plane))
 
     # --- health and metrics -----------------------------------------------------------------
 
@@ -318,27 +333,28 @@ def _describe(problems: list[dict]) -> str:
 
 
 def _add_error_handlers(app: FastAPI) -> None:
-    def request_id(request: Request) -> str | None:
-        return getattr(request.state, "request_id", None)
+    def reply(request: Request, status: int, code: str, message: str, headers=None) -> JSONResponse:
+        request_id = getattr(request.state, "request_id", None)
+        return error_response(status, code, message, request_id, headers, request.url.path)
 
     @app.exception_handler(errors.ServerError)
     async def server_error(request: Request, error: errors.ServerError) -> JSONResponse:
-        return error_response(error.status, error.code, error.message, request_id(request), error.headers)
+        return reply(request, error.status, error.code, error.message, error.headers)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, error: RequestValidationError) -> JSONResponse:
-        return error_response(422, "invalid_request", _describe(list(error.errors())), request_id(request))
+        return reply(request, 422, "invalid_request", _describe(list(error.errors())))
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
         codes = {400: "bad_request", 404: "not_found", 405: "method_not_allowed", 413: "body_too_large"}
         code = codes.get(error.status_code, f"http_{error.status_code}")
-        return error_response(error.status_code, code, str(error.detail), request_id(request), error.headers)
+        return reply(request, error.status_code, code, str(error.detail), error.headers)
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, error: Exception) -> JSONResponse:
-        log.exception("unhandled error", extra={"request_id": request_id(request)})
-        return error_response(500, "internal_error", f"{type(error).__name__}: {error}", request_id(request))
+        log.exception("unhandled error", extra={"request_id": getattr(request.state, "request_id", None)})
+        return reply(request, 500, "internal_error", f"{type(error).__name__}: {error}")
 
 
 async def _load(plane: DataPlane, on_fatal: Callable[[], None] | None) -> None:

@@ -36,6 +36,20 @@ log = logging.getLogger("drivemamba.server")
 
 
 @dataclass(frozen=True)
+class FrameRun:
+    """What one frame's model step gave a stream."""
+
+    outputs: dict[str, np.ndarray]  # the model's outputs for this stream, no batch axis
+    command: int
+    frame_index: int
+    memory_frames: int  # earlier frames the answer drew on
+    reset_reason: str | None  # why it started from empty memory, if it did
+    queue_s: float
+    inference_s: float
+    batch_size: int
+
+
+@dataclass(frozen=True)
 class Options:
     """Per-request choices of the answer."""
 
@@ -99,13 +113,13 @@ class DataPlane:
     def ready(self) -> bool:
         return self.runtime is not None
 
-    def _require_ready(self) -> tuple[Runtime, StreamTable, Batcher]:
+    def require_ready(self) -> tuple[Runtime, StreamTable, Batcher]:
         if self.runtime is None or self.streams is None or self.batcher is None:
             raise errors.unavailable(self.load_error or "the model is still loading", code="not_ready", retry_after_s=5)
         return self.runtime, self.streams, self.batcher
 
     def model_info(self) -> ModelInfo:
-        runtime, _, _ = self._require_ready()
+        runtime, _, _ = self.require_ready()
         info, cfg = runtime.info, runtime.config
         return ModelInfo(
             name=info.name,
@@ -130,7 +144,7 @@ class DataPlane:
 
     async def register_stream(self, stream_id: str, rig: RigRequest) -> tuple[StreamInfo, bool]:
         """Register a stream's rig, or reset the stream; returns its info and whether it is new."""
-        runtime, table, _ = self._require_ready()
+        runtime, table, _ = self.require_ready()
         cameras = runtime.config.cameras
         missing = [c for c in cameras if c not in rig.cameras]
         unknown = [c for c in rig.cameras if c not in cameras]
@@ -148,16 +162,16 @@ class DataPlane:
         return self._info(stream), created
 
     def stream_info(self, stream_id: str) -> StreamInfo:
-        _, table, _ = self._require_ready()
+        _, table, _ = self.require_ready()
         return self._info(table.get(stream_id))
 
     def delete_stream(self, stream_id: str) -> None:
-        _, table, _ = self._require_ready()
+        _, table, _ = self.require_ready()
         table.delete(stream_id)
         self._update_stream_gauges()
 
     def list_streams(self) -> StreamList:
-        _, table, _ = self._require_ready()
+        _, table, _ = self.require_ready()
         return StreamList(streams=[self._info(s) for s in table.streams()], max_streams=table.max_streams)
 
     def _info(self, stream: Stream) -> StreamInfo:
@@ -185,7 +199,7 @@ class DataPlane:
         self, stream_id: str, parts: dict[str, bytes], meta: FrameMeta, options: Options, started: float
     ) -> dict:
         """Decode a frame's images and run it (``started``: ``time.perf_counter()`` at arrival)."""
-        runtime, table, _ = self._require_ready()
+        runtime, table, _ = self.require_ready()
         table.check_order(table.get(stream_id), meta.timestamp)  # 404 and 409 before any decoding (checked again later)
         cfg = runtime.config
         missing = [c for c in cfg.cameras if c not in parts]
@@ -216,8 +230,40 @@ class DataPlane:
         decode_s: float = 0.0,
     ) -> dict:
         """Run one frame of decoded images (uint8 [cameras, 3, H, W]) for a stream: the result JSON."""
-        runtime, table, batcher = self._require_ready()
+        run = await self.step_frame(stream_id, images, meta)
+        runtime = self.runtime
+        assert runtime is not None
+        t0 = time.perf_counter()
+        body = postprocess.result_body(run.outputs, runtime.config, run.command, options.score_threshold, options.top_k)
+        postprocess_s = time.perf_counter() - t0
+        total_s = time.perf_counter() - started
+        self.observe(decode=decode_s, queue=run.queue_s, inference=run.inference_s, postprocess=postprocess_s)
+        self.observe(total=total_s)
+        info = runtime.info
+        return {
+            "stream_id": stream_id,
+            "frame_index": run.frame_index,
+            "timestamp": meta.timestamp,
+            "memory": {"frames": run.memory_frames, "reset": run.reset_reason is not None, "reason": run.reset_reason},
+            **body,
+            "timing_ms": {
+                "decode": round(decode_s * 1000, 3),
+                "queue": round(run.queue_s * 1000, 3),
+                "inference": round(run.inference_s * 1000, 3),
+                "postprocess": round(postprocess_s * 1000, 3),
+                "total": round(total_s * 1000, 3),
+            },
+            "batch_size": run.batch_size,
+            "model": {"name": info.name, "version": info.version, "runtime": info.runtime},
+        }
+
+    async def step_frame(self, stream_id: str, images: np.ndarray, meta: FrameMeta) -> FrameRun:
+        """The stateful core: admit the frame, run it in the next batch, commit the new memory."""
+        runtime, table, batcher = self.require_ready()
         cfg = runtime.config
+        if images.shape != (cfg.num_cameras, 3, cfg.image_height, cfg.image_width) or images.dtype != np.uint8:
+            expected = (cfg.num_cameras, 3, cfg.image_height, cfg.image_width)
+            raise errors.invalid(f"images must be uint8 {expected}, got {images.dtype} {images.shape}", "image_size")
         pose = np.asarray(meta.ego_to_global, dtype=np.float64)
         can_bus = np.zeros(cfg.can_bus_dim, dtype=np.float32)
         if meta.can_bus is not None:
@@ -250,43 +296,20 @@ class DataPlane:
                 frame_index = table.commit(stream, admission, meta.timestamp, pose, step.state)
         finally:
             self.incoming -= 1
-
-        t0 = time.perf_counter()
-        body = postprocess.result_body(step.outputs, cfg, command, options.score_threshold, options.top_k)
-        postprocess_s = time.perf_counter() - t0
-        total_s = time.perf_counter() - started
-        self._observe(decode_s, step.queue_s, step.inference_s, postprocess_s, total_s)
         if admission.reset_reason is not None:
             self.metrics.resets.labels(admission.reset_reason).inc()
-        info = runtime.info
-        return {
-            "stream_id": stream_id,
-            "frame_index": frame_index,
-            "timestamp": meta.timestamp,
-            "memory": {
-                "frames": admission.memory_frames,
-                "reset": admission.reset_reason is not None,
-                "reason": admission.reset_reason,
-            },
-            **body,
-            "timing_ms": {
-                "decode": round(decode_s * 1000, 3),
-                "queue": round(step.queue_s * 1000, 3),
-                "inference": round(step.inference_s * 1000, 3),
-                "postprocess": round(postprocess_s * 1000, 3),
-                "total": round(total_s * 1000, 3),
-            },
-            "batch_size": step.batch_size,
-            "model": {"name": info.name, "version": info.version, "runtime": info.runtime},
-        }
+        return FrameRun(
+            outputs=step.outputs,
+            command=command,
+            frame_index=frame_index,
+            memory_frames=admission.memory_frames,
+            reset_reason=admission.reset_reason,
+            queue_s=step.queue_s,
+            inference_s=step.inference_s,
+            batch_size=step.batch_size,
+        )
 
-    def _observe(self, decode_s: float, queue_s: float, inference_s: float, postprocess_s: float, total_s: float):
-        stage = self.metrics.stage_seconds
-        for name, seconds in (
-            ("decode", decode_s),
-            ("queue", queue_s),
-            ("inference", inference_s),
-            ("postprocess", postprocess_s),
-            ("total", total_s),
-        ):
-            stage.labels(name).observe(seconds)
+    def observe(self, **stage_seconds: float) -> None:
+        """Record per-frame stage times (decode, queue, inference, postprocess, total)."""
+        for stage, seconds in stage_seconds.items():
+            self.metrics.stage_seconds.labels(stage).observe(seconds)

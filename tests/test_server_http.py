@@ -376,3 +376,69 @@ def test_limits_token_request_ids_streams_and_metrics(server):
     assert_error(httpx.get(f"{server}/metrics", headers={"Authorization": "Bearer wrong"}), 401)
     assert httpx.get(f"{server}/healthz").json()["status"] == "ok"
     assert httpx.get(f"{server}/readyz").json()["status"] == "ready"
+
+
+def test_tritonclient_runs_a_sequence_over_the_open_inference_protocol(server, runtime):
+    import tritonclient.http as triton
+    from tritonclient.utils import InferenceServerException
+
+    cfg = runtime.config
+    frames = drive(cfg, seed=40, n=3)
+    cameras = {c.name: c for c in camera_rig(cfg.image_width, cfg.image_height)}
+    rig_arrays = {
+        "intrinsics": np.stack([cameras[c].intrinsics for c in cfg.cameras]).astype(np.float32)[None],
+        "cam_to_ego": np.stack([cameras[c].cam_to_ego for c in cfg.cameras]).astype(np.float32)[None],
+    }
+    auth = {"Authorization": f"Bearer {TOKEN}"}  # copied per call: tritonclient writes into the headers it gets
+    triton_client = triton.InferenceServerClient(server.removeprefix("http://"), network_timeout=60)
+
+    def inputs(frame: dict, with_rig: bool, binary: bool = True) -> list:
+        meta = frame["meta"]
+        arrays = {
+            "images": np.ascontiguousarray(frame["images"].transpose(0, 3, 1, 2)[None]),
+            "ego_to_global": np.asarray(meta["ego_to_global"], np.float64)[None],
+            "timestamp": np.array([meta["timestamp"]], np.float64),
+            "can_bus": np.asarray(meta["can_bus"], np.float32)[None],
+            "command": np.array([meta["command"]], np.int64),
+        } | (rig_arrays if with_rig else {})
+        result = []
+        for name, array in arrays.items():
+            tensor = triton.InferInput(name, list(array.shape), triton.np_to_triton_dtype(array.dtype))
+            tensor.set_data_from_numpy(array, binary_data=binary)
+            result.append(tensor)
+        return result
+
+    assert triton_client.is_server_live(headers=dict(auth)) and triton_client.is_model_ready(
+        "drivemamba", headers=dict(auth)
+    )
+    config = triton_client.get_model_config("drivemamba", headers=dict(auth))
+    assert config["sequence_batching"]["max_sequence_idle_microseconds"] == int(IDLE_TIMEOUT_S * 1e6)
+    metadata = triton_client.get_model_metadata("drivemamba", headers=dict(auth))
+    assert {i["name"] for i in metadata["inputs"]} >= {"images", "ego_to_global", "timestamp"}
+
+    expected = reference(runtime, frames)
+    for k, frame in enumerate(frames):
+        result = triton_client.infer(
+            "drivemamba",
+            inputs(frame, with_rig=k == 0),
+            sequence_id=77,
+            sequence_start=k == 0,
+            sequence_end=k == len(frames) - 1,
+            headers=dict(auth),
+        )
+        parameters = result.get_response()["parameters"]
+        assert (parameters["reset"], parameters["frame_index"]) == (k == 0, k)
+        for name, want in expected[k].items():
+            np.testing.assert_allclose(result.as_numpy(name)[0], want, atol=ATOL, rtol=0, err_msg=f"{name} @ {k}")
+    assert_error(client(server).get("/v1/streams/seq-77"), 404)  # the sequence ended
+
+    with pytest.raises(InferenceServerException, match="has not started"):
+        triton_client.infer("drivemamba", inputs(frames[0], with_rig=True), sequence_id=78, headers=dict(auth))
+    alone = triton_client.infer(  # no sequence: empty memory, JSON tensors both ways
+        "drivemamba",
+        inputs(frames[0], with_rig=True, binary=False),
+        outputs=[triton.InferRequestedOutput("plan_commanded", binary_data=False)],
+        headers=dict(auth),
+    )
+    assert alone.get_response()["parameters"]["reset"]
+    np.testing.assert_allclose(alone.as_numpy("plan_commanded")[0], expected[0]["plan_commanded"], atol=ATOL, rtol=0)
