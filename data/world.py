@@ -55,6 +55,7 @@ EVENTS: tuple[str, ...] = (
     "stopped_vehicle",
     "obstacle",
     "cut_in",
+    "cut_out",
     "crossing_traffic",
     "pedestrian_crossing",
 )

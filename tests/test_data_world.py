@@ -29,6 +29,13 @@ def logs():
     return {key: simulate_scene(spec) for key, spec in specs.items()}
 
 
+def test_every_scenario_event_is_a_known_event():
+    from drivemamba.data.world import EVENTS, SCENARIO_EVENTS, SCENARIOS
+
+    assert set(SCENARIO_EVENTS) == set(SCENARIOS)
+    assert {e for events in SCENARIO_EVENTS.values() for e in events} == set(EVENTS)
+
+
 def test_screen_axes_become_a_right_handed_z_up_frame():
     # highway-env's y points down the screen and its heading turns clockwise on screen.
     assert np.allclose(to_world_xy(np.array([3.0, 4.0])), [3.0, -4.0])
