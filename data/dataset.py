@@ -37,6 +37,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from drivemamba.data import nuscenes_format as nf
 from drivemamba.data.rig import CAMERA_NAMES, DEFAULT_HEIGHT, DEFAULT_WIDTH
@@ -86,7 +87,7 @@ def fit_intrinsics(intrinsics: np.ndarray, width_in: int, height_in: int, width:
     return k
 
 
-class DriveLogDataset:
+class DriveLogDataset(torch.utils.data.Dataset):
     """Keyframes of a nuScenes-format folder in scene order (a map-style torch Dataset).
 
     ``split``: a name in the folder's ``splits.json`` or a predefined nuScenes split (None:
@@ -169,8 +170,6 @@ class DriveLogDataset:
         return self._item(index, with_images=False)
 
     def _item(self, index: int, with_images: bool) -> dict:
-        import torch
-
         token = self.samples[index]
         sample = self.nusc.get("sample", token)
         ego_to_global = self.ego_to_global(token)
@@ -369,13 +368,11 @@ def _read_rgb(path: Path) -> np.ndarray:
 
 def collate_frames(items: Sequence[dict]) -> dict:
     """Stack the frames of a batch (one item per stream); targets and meta stay lists."""
-    import torch
-
     frame = {key: torch.stack([item["frame"][key] for item in items]) for key in items[0]["frame"]}
     return {"frame": frame, "targets": [item["targets"] for item in items], "meta": [item["meta"] for item in items]}
 
 
-class StreamBatchSampler:
+class StreamBatchSampler(torch.utils.data.Sampler):
     """Batches of dataset indices for streaming training: the scenes are dealt out to
     ``batch_size`` streams (longest first, each to the stream with the fewest frames so far,
     after a seeded shuffle), and batch t holds frame t of every stream. Streams are cut to

@@ -145,3 +145,14 @@ def test_show_draws_cameras_boxes_and_the_birds_eye_view(folder, tmp_path, capsy
     assert future.sum() > 20
     rows = np.nonzero(future)[0]
     assert rows.mean() < bev.shape[0] / 2  # the ego drives forward: up the picture
+
+
+def test_a_torch_dataloader_streams_the_batches(dataset):
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_sampler=StreamBatchSampler(dataset, batch_size=2, seed=1), collate_fn=collate_frames
+    )
+    batches = list(loader)
+    assert len(batches) == 4
+    assert batches[0]["frame"]["images"].shape == (2, 6, 3, dataset.height, dataset.width)
+    assert all(meta["first_in_scene"] for meta in batches[0]["meta"])
+    assert not any(meta["first_in_scene"] for meta in batches[1]["meta"])
