@@ -1,8 +1,9 @@
 """The REST transport: a FastAPI app over the data plane (DESIGN.md section 6).
 
-``create_app(settings)`` builds the app. Its lifespan loads and warms up the model in a thread
-(``/healthz`` answers meanwhile, ``/readyz`` says 503 until it is done), sweeps idle streams
-while it runs, and on shutdown lets the batcher finish the frames in flight.
+``create_app(settings)`` builds the app. Its lifespan starts the gRPC transport
+(``kserve_grpc.py``) beside it, loads and warms up the model in a thread (``/healthz`` answers
+meanwhile, ``/readyz`` says 503 until it is done), sweeps idle streams while it runs, and on
+shutdown lets gRPC calls and the batcher finish the frames in flight.
 
 Endpoints: ``PUT/GET/DELETE /v1/streams/{id}``, ``GET /v1/streams``, ``POST
 /v1/streams/{id}/frames`` (multipart: one JPEG or PNG file part per camera, named by camera, and
@@ -221,11 +222,19 @@ def create_app(
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        grpc_server = None
+        if settings.grpc_port:
+            from drivemamba.server.kserve_grpc import start_grpc
+
+            grpc_server = await start_grpc(plane, settings)
+            log.info("gRPC (KServe v2) on %s:%d", settings.host, settings.grpc_port)
         loading = asyncio.create_task(_load(plane, on_fatal))
         sweeping = asyncio.create_task(_sweep(plane, min(5.0, settings.idle_timeout_s / 4)))
         try:
             yield
         finally:
+            if grpc_server is not None:
+                await grpc_server.stop(settings.graceful_shutdown_s)
             sweeping.cancel()
             loading.cancel()
             await asyncio.to_thread(plane.close)

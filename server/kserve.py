@@ -52,7 +52,7 @@ NAMES_OF = {np.dtype(v): k for k, v in DATATYPES.items()}
 SEQUENCE_ID = re.compile(r"^[A-Za-z0-9._:-]{1,120}$")
 
 
-def _inputs(plane: DataPlane) -> list[dict]:
+def model_inputs(plane: DataPlane) -> list[dict]:
     """The protocol's input descriptions: name, datatype, shape, whether it may be left out."""
     cfg = plane.runtime.config
     n, h, w = cfg.num_cameras, cfg.image_height, cfg.image_width
@@ -67,7 +67,7 @@ def _inputs(plane: DataPlane) -> list[dict]:
     ]
 
 
-def _outputs(plane: DataPlane) -> list[dict]:
+def model_outputs(plane: DataPlane) -> list[dict]:
     from drivemamba.model.contract import output_spec
 
     return [
@@ -76,17 +76,22 @@ def _outputs(plane: DataPlane) -> list[dict]:
     ]
 
 
-def _platform(plane: DataPlane) -> str:
+def platform(plane: DataPlane) -> str:
     return "onnxruntime_onnx" if plane.runtime.info.runtime == "onnxruntime" else "pytorch_libtorch"
+
+
+def check_model(plane: DataPlane, name: str, version: str | None = None) -> None:
+    """503 until the model is ready, 404 for another model or version."""
+    plane.require_ready()
+    if name not in (MODEL_ALIAS, plane.runtime.info.name) or version not in (None, "", MODEL_VERSION):
+        raise errors.not_found(f"no model {name!r}" + (f" version {version!r}" if version else ""))
 
 
 def kserve_router(plane: DataPlane) -> APIRouter:
     router = APIRouter(prefix="/v2", tags=["kserve v2"])
 
     def model(name: str, version: str | None = None) -> None:
-        plane.require_ready()
-        if name not in (MODEL_ALIAS, plane.runtime.info.name) or version not in (None, MODEL_VERSION):
-            raise errors.not_found(f"no model {name!r}" + (f" version {version!r}" if version else ""))
+        check_model(plane, name, version)
 
     @router.get("")
     async def server_metadata() -> dict:
@@ -105,13 +110,13 @@ def kserve_router(plane: DataPlane) -> APIRouter:
     async def model_metadata(name: str, version: str | None = None) -> dict:
         model(name, version)
         info = plane.runtime.info
-        inputs = [{k: v for k, v in i.items() if k != "optional"} for i in _inputs(plane)]
+        inputs = [{k: v for k, v in i.items() if k != "optional"} for i in model_inputs(plane)]
         return {
             "name": name,
             "versions": [MODEL_VERSION],
-            "platform": _platform(plane),
+            "platform": platform(plane),
             "inputs": inputs,
-            "outputs": _outputs(plane),
+            "outputs": model_outputs(plane),
             "parameters": {"model_name": info.name, "model_version": info.version, "runtime": info.runtime},
         }
 
@@ -132,11 +137,11 @@ def kserve_router(plane: DataPlane) -> APIRouter:
 
         return {
             "name": name,
-            "platform": _platform(plane),
+            "platform": platform(plane),
             "backend": plane.runtime.info.runtime,
             "max_batch_size": 0,  # one stream per request; the server batches streams itself
-            "input": [tensor(t) | {"optional": t["optional"]} for t in _inputs(plane)],
-            "output": [tensor(t) for t in _outputs(plane)],
+            "input": [tensor(t) | {"optional": t["optional"]} for t in model_inputs(plane)],
+            "output": [tensor(t) for t in model_outputs(plane)],
             "sequence_batching": {
                 "max_sequence_idle_microseconds": int(s.idle_timeout_s * 1e6),
                 "control_input": [],  # the start and end flags travel as request parameters
@@ -154,7 +159,7 @@ def kserve_router(plane: DataPlane) -> APIRouter:
         model(name, version)
         header, tensors = _read_request(await request.body(), request.headers.get(HEADER_LENGTH))
         parameters = header.get("parameters") or {}
-        run, stream_id = await _run(plane, tensors, parameters)
+        run, stream_id = await run_request(plane, tensors, parameters)
         return _answer(header, name, run, stream_id, parameters)
 
     return router
@@ -216,7 +221,8 @@ def _sequence(parameters: dict) -> str | None:
     return f"seq-{text}"
 
 
-async def _run(plane: DataPlane, tensors: dict[str, np.ndarray], parameters: dict) -> tuple[FrameRun, str]:
+async def run_request(plane: DataPlane, tensors: dict[str, np.ndarray], parameters: dict) -> tuple[FrameRun, str]:
+    """One inference request of either transport: its input tensors and parameters, run on its stream."""
     cfg = plane.runtime.config
     n = cfg.num_cameras
     images = _one(tensors, "images", (n, 3, cfg.image_height, cfg.image_width))

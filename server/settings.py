@@ -23,7 +23,8 @@ class ServerSettings(BaseSettings):
 
     # transport
     host: str = Field("127.0.0.1", description="address to listen on")
-    port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free port)")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port of HTTP (REST and KServe v2)")
+    grpc_port: int = Field(8001, ge=0, le=65535, description="TCP port of KServe v2 over gRPC (0: no gRPC)")
     token: str | None = Field(None, description="bearer token required on every endpoint but /healthz and /readyz")
     max_body_mb: float = Field(32.0, gt=0, description="largest request body accepted, MiB (413 beyond)")
     log_level: str = Field("info", description="log level of the server's JSON-line logs")

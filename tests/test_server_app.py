@@ -32,7 +32,7 @@ class SlowRuntime(TorchRuntime):
 
 def test_readyz_says_503_until_the_model_has_loaded_and_warmed_up():
     release = threading.Event()
-    settings = ServerSettings(warmup_frames=1)
+    settings = ServerSettings(warmup_frames=1, grpc_port=0)
     app = create_app(settings, plane=DataPlane(settings, runtime=SlowRuntime(release)))
     with TestClient(app) as client:
         assert client.get("/healthz").json() == {"status": "ok", "detail": None}
@@ -50,7 +50,7 @@ def test_readyz_says_503_until_the_model_has_loaded_and_warmed_up():
 
 def test_a_model_that_fails_to_load_is_reported_and_stops_the_server(tmp_path):
     stopped = threading.Event()
-    settings = ServerSettings(onnx=str(tmp_path / "missing.onnx"))
+    settings = ServerSettings(onnx=str(tmp_path / "missing.onnx"), grpc_port=0)
     with TestClient(create_app(settings, on_fatal=stopped.set)) as client:
         assert stopped.wait(30)
         failed = client.get("/readyz")

@@ -46,11 +46,12 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def running_server(folder: Path, flags: dict[str, str]) -> Iterator[str]:
-    """``python -m drivemamba.server`` with ``flags`` on a free port, until it is ready; its base URL."""
-    port = free_port()
+def running_server(folder: Path, flags: dict[str, str], port: int = 0, grpc_port: int = 0) -> Iterator[str]:
+    """``python -m drivemamba.server`` with ``flags`` (on free ports unless given), until it is ready; its URL."""
+    port, grpc_port = port or free_port(), grpc_port or free_port()
     log_path = folder / "server.log"
-    command = [sys.executable, "-m", "drivemamba.server", "--port", str(port), *[x for kv in flags.items() for x in kv]]
+    ports = ["--port", str(port), "--grpc-port", str(grpc_port)]
+    command = [sys.executable, "-m", "drivemamba.server", *ports, *[x for kv in flags.items() for x in kv]]
     env = {k: v for k, v in os.environ.items() if not k.startswith("DRIVEMAMBA_")}
     with open(log_path, "w") as log:
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
@@ -79,7 +80,12 @@ def running_server(folder: Path, flags: dict[str, str]) -> Iterator[str]:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def grpc_port() -> int:
+    return free_port()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory, grpc_port):
     flags = {
         "--variant": "test",
         "--seed": "0",
@@ -93,7 +99,7 @@ def server(tmp_path_factory):
         "--max-queue-delay-ms": "50",
         "--warmup-frames": "1",
     }
-    with running_server(tmp_path_factory.mktemp("server"), flags) as base:
+    with running_server(tmp_path_factory.mktemp("server"), flags, grpc_port=grpc_port) as base:
         yield base
 
 
@@ -442,3 +448,62 @@ def test_tritonclient_runs_a_sequence_over_the_open_inference_protocol(server, r
     )
     assert alone.get_response()["parameters"]["reset"]
     np.testing.assert_allclose(alone.as_numpy("plan_commanded")[0], expected[0]["plan_commanded"], atol=ATOL, rtol=0)
+
+
+def test_tritonclient_over_grpc_streams_a_sequence_and_gets_the_runtime_results(server, grpc_port, runtime):
+    import queue
+
+    import tritonclient.grpc as triton
+
+    cfg = runtime.config
+    frames = drive(cfg, seed=50, n=3)
+    cameras = {c.name: c for c in camera_rig(cfg.image_width, cfg.image_height)}
+    rig_arrays = {
+        "intrinsics": np.stack([cameras[c].intrinsics for c in cfg.cameras]).astype(np.float32)[None],
+        "cam_to_ego": np.stack([cameras[c].cam_to_ego for c in cfg.cameras]).astype(np.float32)[None],
+    }
+    metadata = {"authorization": f"Bearer {TOKEN}"}
+
+    def inputs(frame: dict, with_rig: bool) -> list:
+        meta = frame["meta"]
+        arrays = {
+            "images": np.ascontiguousarray(frame["images"].transpose(0, 3, 1, 2)[None]),
+            "ego_to_global": np.asarray(meta["ego_to_global"], np.float64)[None],
+            "timestamp": np.array([meta["timestamp"]], np.float64),
+            "command": np.array([meta["command"]], np.int64),
+            "can_bus": np.asarray(meta["can_bus"], np.float32)[None],
+        } | (rig_arrays if with_rig else {})
+        result = []
+        for name, array in arrays.items():
+            tensor = triton.InferInput(name, list(array.shape), triton.np_to_triton_dtype(array.dtype))
+            tensor.set_data_from_numpy(array)
+            result.append(tensor)
+        return result
+
+    grpc_client = triton.InferenceServerClient(f"127.0.0.1:{grpc_port}")
+    assert grpc_client.is_server_live() and grpc_client.is_model_ready("drivemamba", headers=metadata)
+    config = grpc_client.get_model_config("drivemamba", headers=metadata, as_json=True)["config"]
+    assert config["sequence_batching"]["oldest"]["max_candidate_sequences"]
+    with pytest.raises(triton.InferenceServerException, match="bearer token"):
+        grpc_client.get_model_metadata("drivemamba")
+
+    expected = reference(runtime, frames)
+    first = grpc_client.infer(
+        "drivemamba", inputs(frames[0], True), sequence_id=90, sequence_start=True, headers=metadata
+    )
+    assert first.get_response(as_json=True)["parameters"]["reset"]["bool_param"]
+    answers: queue.Queue = queue.Queue()
+    grpc_client.start_stream(callback=lambda result, error: answers.put((result, error)), headers=metadata)
+    try:
+        for k, frame in enumerate(frames[1:], start=1):
+            grpc_client.async_stream_infer(
+                "drivemamba", inputs(frame, False), sequence_id=90, sequence_end=k == len(frames) - 1
+            )
+        results = [answers.get(timeout=60) for _ in frames[1:]]
+    finally:
+        grpc_client.stop_stream()
+    for k, (result, error) in enumerate([(first, None), *results]):
+        assert error is None, error
+        for name, want in expected[k].items():
+            np.testing.assert_allclose(result.as_numpy(name)[0], want, atol=ATOL, rtol=0, err_msg=f"{name} @ {k}")
+    assert_error(client(server).get("/v1/streams/seq-90"), 404)  # the sequence ended

@@ -1,0 +1,226 @@
+"""The Open Inference Protocol over gRPC: ``inference.GRPCInferenceService``, on the same data plane.
+
+The protocol's messages and service stubs are the ones that tritonclient ships
+(``tritonclient.grpc.service_pb2``, ``model_config_pb2``), so Triton's gRPC client works
+unchanged. Served: ServerLive, ServerReady, ModelReady, ServerMetadata, ModelMetadata,
+ModelConfig (with ``sequence_batching``), ModelInfer and ModelStreamInfer (a bidirectional
+stream answered in order, one response per request, an error as the response's
+``error_message``). Tensors arrive as ``raw_input_contents`` or typed ``contents`` and leave as
+``raw_output_contents``; the request, the sequence parameters and the answer's parameters are
+those of the REST side (``kserve.py``: ``run_request``). With a bearer token set, every call
+but ServerLive and ServerReady needs ``authorization: Bearer <token>`` metadata.
+
+``start_grpc(plane, settings)`` starts a ``grpc.aio`` server on the app's event loop.
+"""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import AsyncIterator
+
+import grpc
+import numpy as np
+from tritonclient.grpc import model_config_pb2, service_pb2, service_pb2_grpc
+
+from drivemamba import __version__
+from drivemamba.server import errors
+from drivemamba.server.dataplane import DataPlane
+from drivemamba.server.kserve import (
+    DATATYPES,
+    MODEL_VERSION,
+    NAMES_OF,
+    check_model,
+    model_inputs,
+    model_outputs,
+    platform,
+    run_request,
+)
+from drivemamba.server.settings import ServerSettings
+
+STATUS = {
+    400: grpc.StatusCode.INVALID_ARGUMENT,
+    401: grpc.StatusCode.UNAUTHENTICATED,
+    404: grpc.StatusCode.NOT_FOUND,
+    409: grpc.StatusCode.FAILED_PRECONDITION,
+    413: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    415: grpc.StatusCode.INVALID_ARGUMENT,
+    422: grpc.StatusCode.INVALID_ARGUMENT,
+    429: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    503: grpc.StatusCode.UNAVAILABLE,
+}
+CONTENTS = {  # the InferTensorContents field of each datatype
+    "BOOL": "bool_contents",
+    "UINT8": "uint_contents",
+    "INT32": "int_contents",
+    "INT64": "int64_contents",
+    "FP32": "fp32_contents",
+    "FP64": "fp64_contents",
+}
+
+
+def _parameters(parameters) -> dict:
+    return {key: getattr(value, value.WhichOneof("parameter_choice")) for key, value in parameters.items()}
+
+
+def _parameter(value) -> service_pb2.InferParameter:
+    if isinstance(value, bool):
+        return service_pb2.InferParameter(bool_param=value)
+    if isinstance(value, int):
+        return service_pb2.InferParameter(int64_param=value)
+    return service_pb2.InferParameter(string_param=str(value))
+
+
+def _tensors(request: service_pb2.ModelInferRequest) -> dict[str, np.ndarray]:
+    tensors = {}
+    for index, tensor in enumerate(request.inputs):
+        try:
+            dtype = np.dtype(DATATYPES[tensor.datatype])
+            shape = list(tensor.shape)
+            if request.raw_input_contents:
+                array = np.frombuffer(request.raw_input_contents[index], dtype=dtype).reshape(shape)
+            else:
+                array = np.asarray(getattr(tensor.contents, CONTENTS[tensor.datatype]), dtype=dtype).reshape(shape)
+        except (KeyError, IndexError, ValueError) as error:
+            raise errors.bad_request(f"input {tensor.name!r}: {type(error).__name__}: {error}") from None
+        tensors[tensor.name] = array
+    return tensors
+
+
+class InferenceService(service_pb2_grpc.GRPCInferenceServiceServicer):
+    def __init__(self, plane: DataPlane, token: str | None) -> None:
+        self.plane = plane
+        self.token = token
+
+    async def _guard(self, context: grpc.aio.ServicerContext, name: str | None = None, version: str = "") -> None:
+        """Abort the call unless its token is right and (given ``name``) the model is there and ready."""
+        try:
+            if self.token:
+                given = dict(context.invocation_metadata()).get("authorization", "")
+                scheme, _, value = given.partition(" ")
+                if scheme.lower() != "bearer" or not secrets.compare_digest(value.strip(), self.token):
+                    raise errors.ServerError(401, "unauthorized", "a bearer token is required")
+            if name is not None:
+                check_model(self.plane, name, version)
+        except errors.ServerError as error:
+            await context.abort(STATUS.get(error.status, grpc.StatusCode.INTERNAL), error.message)
+
+    async def ServerLive(self, request, context):
+        return service_pb2.ServerLiveResponse(live=True)
+
+    async def ServerReady(self, request, context):
+        return service_pb2.ServerReadyResponse(ready=self.plane.ready)
+
+    async def ModelReady(self, request, context):
+        await self._guard(context)
+        try:
+            check_model(self.plane, request.name, request.version)
+        except errors.ServerError:
+            return service_pb2.ModelReadyResponse(ready=False)
+        return service_pb2.ModelReadyResponse(ready=True)
+
+    async def ServerMetadata(self, request, context):
+        await self._guard(context)
+        return service_pb2.ServerMetadataResponse(
+            name="drivemamba", version=__version__, extensions=["binary_tensor_data", "sequence"]
+        )
+
+    async def ModelMetadata(self, request, context):
+        await self._guard(context, request.name, request.version)
+
+        def metadata(t: dict) -> service_pb2.ModelMetadataResponse.TensorMetadata:
+            return service_pb2.ModelMetadataResponse.TensorMetadata(
+                name=t["name"], datatype=t["datatype"], shape=t["shape"]
+            )
+
+        return service_pb2.ModelMetadataResponse(
+            name=request.name,
+            versions=[MODEL_VERSION],
+            platform=platform(self.plane),
+            inputs=[metadata(t) for t in model_inputs(self.plane)],
+            outputs=[metadata(t) for t in model_outputs(self.plane)],
+        )
+
+    async def ModelConfig(self, request, context):
+        await self._guard(context, request.name, request.version)
+        s, mc = self.plane.settings, model_config_pb2
+        data_type = lambda t: mc.DataType.Value(f"TYPE_{t['datatype']}")  # noqa: E731
+        config = mc.ModelConfig(
+            name=request.name,
+            platform=platform(self.plane),
+            backend=self.plane.runtime.info.runtime,
+            max_batch_size=0,
+            input=[
+                mc.ModelInput(name=t["name"], data_type=data_type(t), dims=t["shape"], optional=t["optional"])
+                for t in model_inputs(self.plane)
+            ],
+            output=[
+                mc.ModelOutput(name=t["name"], data_type=data_type(t), dims=t["shape"])
+                for t in model_outputs(self.plane)
+            ],
+            sequence_batching=mc.ModelSequenceBatching(
+                max_sequence_idle_microseconds=int(s.idle_timeout_s * 1e6),
+                oldest=mc.ModelSequenceBatching.StrategyOldest(
+                    max_candidate_sequences=s.max_streams,
+                    preferred_batch_size=[self.plane.batcher.max_batch],
+                    max_queue_delay_microseconds=int(s.max_queue_delay_ms * 1000),
+                ),
+            ),
+        )
+        return service_pb2.ModelConfigResponse(config=config)
+
+    async def _infer(self, request: service_pb2.ModelInferRequest) -> service_pb2.ModelInferResponse:
+        check_model(self.plane, request.model_name, request.model_version)
+        parameters = _parameters(request.parameters)
+        run, stream_id = await run_request(self.plane, _tensors(request), parameters)
+        names = [o.name for o in request.outputs] or list(run.outputs)
+        unknown = [n for n in names if n not in run.outputs]
+        if unknown:
+            raise errors.bad_request(f"unknown outputs {unknown}; the model has {list(run.outputs)}")
+        response = service_pb2.ModelInferResponse(model_name=request.model_name, model_version=MODEL_VERSION)
+        response.id = request.id
+        for name in names:
+            array = np.ascontiguousarray(run.outputs[name][None])
+            response.outputs.add(name=name, datatype=NAMES_OF[array.dtype], shape=list(array.shape))
+            response.raw_output_contents.append(array.tobytes())
+        answer = {
+            "sequence_id": parameters.get("sequence_id", 0),
+            "reset": run.reset_reason is not None,
+            "reset_reason": run.reset_reason or "",
+            "frame_index": run.frame_index,
+            "memory_frames": run.memory_frames,
+            "stream_id": stream_id,
+        }
+        for key, value in answer.items():
+            response.parameters[key].CopyFrom(_parameter(value))
+        return response
+
+    async def ModelInfer(self, request, context):
+        await self._guard(context)
+        try:
+            return await self._infer(request)
+        except errors.ServerError as error:
+            await context.abort(STATUS.get(error.status, grpc.StatusCode.INTERNAL), error.message)
+
+    async def ModelStreamInfer(self, request_iterator, context) -> AsyncIterator[service_pb2.ModelStreamInferResponse]:
+        await self._guard(context)
+        async for request in request_iterator:
+            try:
+                yield service_pb2.ModelStreamInferResponse(infer_response=await self._infer(request))
+            except errors.ServerError as error:
+                yield service_pb2.ModelStreamInferResponse(error_message=error.message)
+
+
+async def start_grpc(plane: DataPlane, settings: ServerSettings) -> grpc.aio.Server:
+    """The gRPC server on ``settings.host:grpc_port``, started."""
+    server = grpc.aio.server(
+        options=[
+            ("grpc.max_receive_message_length", settings.max_body_bytes),
+            ("grpc.max_send_message_length", 64 * 1024 * 1024),
+        ]
+    )
+    service_pb2_grpc.add_GRPCInferenceServiceServicer_to_server(InferenceService(plane, settings.token), server)
+    address = f"{settings.host}:{settings.grpc_port}"
+    if server.add_insecure_port(address) == 0:
+        raise RuntimeError(f"cannot listen for gRPC on {address}")
+    await server.start()
+    return server
