@@ -1,15 +1,15 @@
 """The data plane: what the server does, independent of the transport that asks for it.
 
-The REST app (``app.py``) and, later, the Open Inference Protocol endpoints call the same
-methods: register, inspect, list and delete streams, and run a frame. ``infer`` takes encoded
-images (decode, validate, run, postprocess); ``infer_arrays`` takes decoded ones and is the
-stateful core: under the stream's lock it admits the frame (order, resets), builds the model's
-frame (rig, pose, float32 time step computed in float64), waits for the batcher and commits the
-new memory. Every check happens before the commit, so a refused frame leaves the stream as it
-was.
+The native REST app (``app.py``) and the Open Inference Protocol over REST and gRPC
+(``kserve.py``, ``kserve_grpc.py``) call the same methods: register, inspect, list and delete
+streams, and run a frame. ``infer`` takes encoded images (decode, validate, run, the result
+JSON); ``infer_arrays`` takes decoded ones; ``step_frame`` is the stateful core that both end in:
+under the stream's lock it admits the frame (order, resets), builds the model's frame (rig,
+pose, float32 time step computed in float64), waits for the batcher and commits the new memory.
+Every check happens before the commit, so a refused frame leaves the stream as it was.
 
 ``load`` (blocking, run in a thread by the app's lifespan) builds the runtime, warms it up and
-starts the batcher; until it has finished the plane is not ready.
+starts the batcher; until it has finished the plane is not ready (503).
 """
 
 from __future__ import annotations
