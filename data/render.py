@@ -28,6 +28,7 @@ The ground is textured from a bird's-eye image of the road drawn with OpenCV per
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -125,6 +126,15 @@ def _painted_lines(log: SceneLog) -> list[tuple[np.ndarray, float]]:
     return cached
 
 
+def _extents(log: SceneLog, key: str, shapes: list[np.ndarray]) -> np.ndarray:
+    """Bounding boxes [N, 4] (x_min, y_min, x_max, y_max) of a scene's shapes, computed once."""
+    cached = log.info.get(key)
+    if cached is None or len(cached) != len(shapes):
+        cached = np.array([[*p.min(axis=0), *p.max(axis=0)] for p in shapes]).reshape(-1, 4)
+        log.info[key] = cached
+    return cached
+
+
 def ground_levels(log: SceneLog, center: np.ndarray, lighting: Lighting) -> list[GroundLevel]:
     """The bird's-eye ground images around ``center`` (world X, Y): fine, then coarse."""
     levels = []
@@ -138,21 +148,23 @@ def ground_levels(log: SceneLog, center: np.ndarray, lighting: Lighting) -> list
             return np.round((points - origin) / resolution * 4).astype(np.int32)  # 2 bits of sub-pixel
 
         road = tuple(float(c) for c in lighting.road)
-        for polygon in log.lane_surfaces:
-            if _near(polygon, center, half):
-                cv2.fillPoly(image, [to_px(polygon)], road, lineType=cv2.LINE_AA, shift=2)
+        surfaces_near = _near(_extents(log, "_surface_extents", log.lane_surfaces), center, half)
+        for polygon in (p for p, near in zip(log.lane_surfaces, surfaces_near, strict=True) if near):
+            cv2.fillPoly(image, [to_px(polygon)], road, lineType=cv2.LINE_AA, shift=2)
         marking = tuple(float(c) for c in lighting.marking)
-        for stroke, width in _painted_lines(log):
-            if _near(stroke, center, half):
-                thickness = max(1, round(width / resolution))
-                cv2.polylines(image, [to_px(stroke)], False, marking, thickness, cv2.LINE_AA, shift=2)
+        strokes = _painted_lines(log)
+        strokes_near = _near(_extents(log, "_stroke_extents", [stroke for stroke, _ in strokes]), center, half)
+        for stroke, width in (x for x, near in zip(strokes, strokes_near, strict=True) if near):
+            thickness = max(1, round(width / resolution))
+            cv2.polylines(image, [to_px(stroke)], False, marking, thickness, cv2.LINE_AA, shift=2)
         levels.append(GroundLevel(image, origin, resolution))
     return levels
 
 
-def _near(points: np.ndarray, center: np.ndarray, half: float) -> bool:
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    return bool(np.all(hi >= center - half) and np.all(lo <= center + half))
+def _near(extents: np.ndarray, center: np.ndarray, half: float) -> np.ndarray:
+    """Which bounding boxes [N, 4] overlap the square of half-size ``half`` around ``center``."""
+    lo, hi = center - half, center + half
+    return (extents[:, 2] >= lo[0]) & (extents[:, 3] >= lo[1]) & (extents[:, 0] <= hi[0]) & (extents[:, 1] <= hi[1])
 
 
 def _sample_ground(levels: list[GroundLevel], xy: np.ndarray) -> np.ndarray:
@@ -281,7 +293,7 @@ def render_camera(
     """Ray-cast one camera: ground plane z = 0, then every box, nearest hit wins."""
     h, w = camera.height, camera.width
     cam_to_world = ego_to_world @ camera.cam_to_ego
-    rays = (camera.pixel_rays().reshape(-1, 3)) @ cam_to_world[:3, :3].T  # world directions, camera z = 1
+    rays = _camera_rays(camera) @ cam_to_world[:3, :3].T  # world directions, camera z = 1
     origin = cam_to_world[:3, 3]
     n = len(rays)
 
@@ -291,10 +303,11 @@ def render_camera(
     t_ground = np.where(down, -origin[2] / np.where(down, rays[:, 2], -1.0), np.inf)
     ground = down & (t_ground <= MAX_DEPTH_M * 4)
     depth[ground] = t_ground[ground]
-    colour = np.empty((n, 3), np.float64)
-    elevation = rays[:, 2] / np.linalg.norm(rays, axis=1)
+    # Colours in float32 (geometry stays float64): [0, 255] needs no more.
+    sky_horizon, sky_top = lighting.sky_horizon.astype(np.float32), lighting.sky_top.astype(np.float32)
+    elevation = (rays[:, 2] / np.linalg.norm(rays, axis=1)).astype(np.float32)
     blend = np.clip(elevation * 4.0, 0.0, 1.0)[:, None]
-    colour[:] = lighting.sky_horizon * (1 - blend) + lighting.sky_top * blend
+    colour = sky_horizon * (1 - blend) + sky_top * blend
     hit_xy = origin[:2] + t_ground[ground, None] * rays[ground, :2]
     ground_light = lighting.ambient + (1 - lighting.ambient) * max(lighting.sun[2], 0.0)
     colour[ground] = _sample_ground(levels, hit_xy) * ground_light
@@ -333,19 +346,36 @@ def render_camera(
         normal = normal_local @ rotation.T
         local = o_local + t_hit[:, None] * d_local[hit]
         shade = lighting.ambient + (1 - lighting.ambient) * np.clip(normal @ lighting.sun, 0.0, 1.0)
-        colour[rows] = _box_detail(box, local, axis, box.colour) * shade[:, None]
+        colour[rows] = (_box_detail(box, local, axis, box.colour) * shade[:, None]).astype(np.float32)
         depth[rows] = t_hit
         index[rows] = k
 
     # Haze, exposure and sensor noise.
     finite = np.isfinite(depth)
-    fog = np.zeros(n)
+    fog = np.zeros(n, np.float32)
     fog[finite] = 1.0 - np.exp(-depth[finite] / lighting.haze_m)
-    colour = colour * (1 - fog[:, None]) + lighting.sky_horizon * fog[:, None]
-    colour = colour * lighting.exposure + rng.normal(0.0, lighting.noise_sigma, size=colour.shape)
+    colour = colour * (1 - fog[:, None]) + sky_horizon * fog[:, None]
+    colour *= np.float32(lighting.exposure)
+    colour += np.float32(lighting.noise_sigma) * rng.standard_normal(colour.shape, dtype=np.float32)
     rgb = np.clip(colour, 0, 255).astype(np.uint8).reshape(h, w, 3)
     depth_out = np.where(finite & (depth <= MAX_DEPTH_M), depth, 0.0).astype(np.float32).reshape(h, w)
     return CameraImage(rgb, depth_out, index.reshape(h, w), coverage)
+
+
+@functools.lru_cache(maxsize=64)
+def _rays_for(width: int, height: int, intrinsics: bytes) -> np.ndarray:
+    k = np.frombuffer(intrinsics, np.float64).reshape(3, 3)
+    u = np.arange(width, dtype=np.float64) + 0.5
+    v = np.arange(height, dtype=np.float64) + 0.5
+    uu, vv = np.meshgrid(u, v)
+    rays = np.stack([uu, vv, np.ones_like(uu)], axis=-1).reshape(-1, 3) @ np.linalg.inv(k).T
+    rays.setflags(write=False)
+    return rays
+
+
+def _camera_rays(camera: Camera) -> np.ndarray:
+    """Camera.pixel_rays() as [H * W, 3], cached per image size and intrinsics."""
+    return _rays_for(camera.width, camera.height, np.ascontiguousarray(camera.intrinsics, np.float64).tobytes())
 
 
 def _projected_rect(box: RenderBox, world_to_cam: np.ndarray, camera: Camera):
