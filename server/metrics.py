@@ -5,7 +5,8 @@ as tests do, never collide), exposed at ``/metrics``.
 - ``drivemamba_stage_seconds{stage}``: decode, queue, inference, postprocess, total per frame;
 - ``drivemamba_streams`` (registered), ``drivemamba_stream_memory_bytes``,
   ``drivemamba_streams_expired_total``, ``drivemamba_stream_resets_total{reason}``;
-- ``drivemamba_batch_size`` (frames per runtime step) and ``drivemamba_queue_depth``.
+- ``drivemamba_batch_size`` (frames per runtime step) and ``drivemamba_queue_depth``;
+- the process's own (``process_resident_memory_bytes``, CPU seconds, open files).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from prometheus_client import (
     Counter,
     Gauge,
     Histogram,
+    ProcessCollector,
     disable_created_metrics,
     generate_latest,
 )
@@ -49,6 +51,7 @@ class Metrics:
             "drivemamba_batch_size", "frames per runtime step", buckets=batch_buckets, registry=r
         )
         self.queue_depth = Gauge("drivemamba_queue_depth", "frames waiting for the runtime", registry=r)
+        ProcessCollector(registry=r)  # process_resident_memory_bytes, process_cpu_seconds_total, ...
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -507,3 +507,50 @@ def test_tritonclient_over_grpc_streams_a_sequence_and_gets_the_runtime_results(
         for name, want in expected[k].items():
             np.testing.assert_allclose(result.as_numpy(name)[0], want, atol=ATOL, rtol=0, err_msg=f"{name} @ {k}")
     assert_error(client(server).get("/v1/streams/seq-90"), 404)  # the sequence ended
+
+
+def metric(base: str, name: str) -> float:
+    text = client(base).get("/metrics").text
+    return float(next(line.split()[-1] for line in text.splitlines() if line.startswith(name + " ")))
+
+
+@pytest.mark.slow
+def test_32_streams_for_20_seconds_without_errors_leaks_or_growth(tmp_path, runtime):
+    cfg, streams, seconds = runtime.config, 32, 20.0
+    flags = {"--variant": "test", "--threads": "1", "--token": TOKEN, "--max-streams": "40", "--max-batch": "8"}
+    drives = {f"load-{i}": drive(cfg, seed=100 + i, n=12) for i in range(streams)}
+    bodies = {s: [parts(cfg, frame) for frame in frames] for s, frames in drives.items()}
+    with running_server(tmp_path, flags) as base:
+        start = time.monotonic()
+
+        def run(stream_id: str) -> list[dict]:
+            answers = []
+            with client(base) as http:
+                assert http.put(f"/v1/streams/{stream_id}", json=rig(cfg.image_width, cfg.image_height)).is_success
+                for files in bodies[stream_id]:
+                    if time.monotonic() - start > seconds:
+                        break
+                    response = post(http, stream_id, files)
+                    assert response.status_code == 200, response.text
+                    answers.append(response.json())
+            return answers
+
+        with ThreadPoolExecutor(streams) as pool:
+            running = [pool.submit(run, s) for s in drives]
+            time.sleep(seconds / 4)
+            early_rss = metric(base, "process_resident_memory_bytes")
+            answers = dict(zip(drives, [r.result() for r in running], strict=True))
+        late_rss = metric(base, "process_resident_memory_bytes")
+        memory = metric(base, "drivemamba_stream_memory_bytes")
+    per_stream = sum(a.nbytes for a in runtime.initial_state(1).values())
+    assert memory == streams * per_stream
+    assert late_rss - early_rss < 150e6, (early_rss, late_rss)
+    frames = sum(len(a) for a in answers.values())
+    assert frames >= streams and max(a["batch_size"] for v in answers.values() for a in v) > 1
+    for got in answers.values():
+        assert [a["frame_index"] for a in got] == list(range(len(got)))
+        assert [a["memory"]["reset"] for a in got] == [k == 0 for k in range(len(got))]
+    for stream_id in list(drives)[:6]:  # no state leaked between streams: each is what it would be alone
+        got = answers[stream_id]
+        for answer, out in zip(got, reference(runtime, drives[stream_id][: len(got)]), strict=True):
+            assert_answer_matches(answer, out, cfg)
