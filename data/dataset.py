@@ -35,12 +35,16 @@ import json
 import math
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from drivemamba.data import nuscenes_format as nf
 from drivemamba.data.rig import CAMERA_NAMES, DEFAULT_HEIGHT, DEFAULT_WIDTH
+
+if TYPE_CHECKING:
+    from nuscenes.nuscenes import NuScenes
 
 DETECTION_CLASSES = (
     "car", "truck", "construction_vehicle", "bus", "trailer",
@@ -103,7 +107,7 @@ class DriveLogDataset(torch.utils.data.Dataset):
         height: int = DEFAULT_HEIGHT,
         cameras: Sequence[str] = CAMERA_NAMES,
         load_depth: bool = False,
-        nusc=None,
+        nusc: NuScenes | None = None,
     ):
         from nuscenes.nuscenes import NuScenes
 

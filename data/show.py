@@ -7,6 +7,7 @@ real nuScenes sample the same way as far as that dataset reads one.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,9 @@ def _box_corners(box: np.ndarray) -> np.ndarray:
     return box_corners(box[:3], box[3:6], yaw)
 
 
-def draw_camera(image_rgb: np.ndarray, intrinsics: np.ndarray, cam_to_ego: np.ndarray, boxes, labels) -> np.ndarray:
+def draw_camera(
+    image_rgb: np.ndarray, intrinsics: np.ndarray, cam_to_ego: np.ndarray, boxes: np.ndarray, labels: Sequence[int]
+) -> np.ndarray:
     """The camera image (BGR) with the boxes' edges drawn where they are in front of it."""
     import cv2
 

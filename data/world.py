@@ -30,8 +30,13 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import gymnasium
+    from highway_env.road.road import Road
 
 SIM_DT = 0.1  # seconds per simulation step
 KEYFRAME_DT = 0.5  # seconds between keyframes (2 Hz, nuScenes)
@@ -323,7 +328,7 @@ def _env_config(scenario: str, rng: np.random.Generator) -> dict:
     return config
 
 
-def make_env(scenario: str, seed: int, rng: np.random.Generator):
+def make_env(scenario: str, seed: int, rng: np.random.Generator) -> gymnasium.Env:
     """A highway-env environment of ``scenario``, reset under ``seed``."""
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the environments)
@@ -779,7 +784,9 @@ def _lane_samples(lane, s_range: tuple[float, float], step: float) -> np.ndarray
     return np.linspace(start, end, n)
 
 
-def extract_road_geometry(road, keyframes: list[Keyframe], margin: float = 150.0):
+def extract_road_geometry(
+    road: Road, keyframes: list[Keyframe], margin: float = 150.0
+) -> tuple[list[np.ndarray], list[MapLine]]:
     """The lane surfaces (polygons) and the map lines of the road near the ego's path, in the
     world frame.
 

@@ -20,8 +20,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -33,6 +34,9 @@ from drivemamba.eval.metrics import (
     planning_l2,
     trajectory_yaws,
 )
+
+if TYPE_CHECKING:
+    from drivemamba.data.dataset import DriveLogDataset
 
 PLAN_STEPS = 6
 PAST_STEPS = 4  # 2 s of history at 0.5 s
@@ -68,7 +72,7 @@ def _obstacles(targets: dict) -> Obstacles:
     return Obstacles(centers=centers.reshape(-1, PLAN_STEPS, 2), yaws=yaws, sizes=sizes, valid=valid)
 
 
-def load_samples(dataset) -> list[PlanningSample]:
+def load_samples(dataset: DriveLogDataset) -> list[PlanningSample]:
     """One PlanningSample per keyframe of a DriveLogDataset (its images are not used)."""
     from drivemamba.data.dataset import DETECTION_CLASSES
 
@@ -138,7 +142,7 @@ def _features(samples: Sequence[PlanningSample]) -> np.ndarray:
 
 def train_ad_mlp(
     samples: Sequence[PlanningSample], epochs: int = 300, seed: int = 0, hidden: int = 256, batch_size: int = 64
-):
+) -> Callable[[Sequence[PlanningSample]], np.ndarray]:
     """Fit AD-MLP (ego status -> 6 waypoints, L1 on the valid ones); returns a predict function.
 
     Trains on one thread: a net this small runs several times faster there than on torch's

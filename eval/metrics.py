@@ -28,8 +28,13 @@ import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from nuscenes.eval.detection.data_classes import DetectionConfig
+    from nuscenes.nuscenes import NuScenes
 
 PLAN_STEP_S = 0.5
 PLAN_HORIZONS_S = (1.0, 2.0, 3.0)
@@ -316,7 +321,7 @@ def motion_metrics(
 # --- detection (nuscenes-devkit) -------------------------------------------------------------------
 
 
-def detection_config(classes: Sequence[str] | None = None):
+def detection_config(classes: Sequence[str] | None = None) -> DetectionConfig:
     """The devkit's ``detection_cvpr_2019`` config; with ``classes``, one whose summary
     (mAP, NDS, mean errors) covers only those classes. (DetectionConfig insists on all ten
     at construction; its summaries then loop over ``class_names``, which is what is
@@ -332,7 +337,7 @@ def detection_config(classes: Sequence[str] | None = None):
     return config
 
 
-def split_sample_tokens(nusc, split: str) -> list[str]:
+def split_sample_tokens(nusc: NuScenes, split: str) -> list[str]:
     """The sample tokens of a split: a custom one from ``splits.json`` or a predefined one."""
     from nuscenes.eval.common.loaders import get_samples_of_custom_split
     from nuscenes.utils.splits import create_splits_scenes, is_predefined_split
@@ -343,7 +348,7 @@ def split_sample_tokens(nusc, split: str) -> list[str]:
     return [s["token"] for s in nusc.sample if nusc.get("scene", s["scene_token"])["name"] in scenes]
 
 
-def ground_truth_results(nusc, split: str) -> dict[str, list[dict]]:
+def ground_truth_results(nusc: NuScenes, split: str) -> dict[str, list[dict]]:
     """The split's ground-truth boxes that the evaluation keeps (within the class ranges,
     with at least one lidar/radar point), as devkit detection results with score 1."""
     from nuscenes.eval.common.loaders import add_center_dist, filter_eval_boxes, load_gt_of_sample_tokens
@@ -371,7 +376,7 @@ def ground_truth_results(nusc, split: str) -> dict[str, list[dict]]:
 
 
 def detection_metrics(
-    nusc,
+    nusc: NuScenes,
     results: dict[str, list[dict]],
     split: str,
     classes: Sequence[str] | None = None,
