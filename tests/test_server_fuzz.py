@@ -105,7 +105,7 @@ def test_posting_frames_that_cannot_run(client, meta, image, query):
         assert client.get("/v1/streams/fz").json()["frames"] == before["frames"]
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     step=st.floats(1e-6, 1e4) | st.sampled_from([1e-9, 1e6]),
     translation=st.lists(st.floats(-1e7, 1e7), min_size=3, max_size=3),

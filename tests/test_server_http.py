@@ -179,6 +179,27 @@ def reference(runtime, frames: list[dict], resets: set[int] = frozenset()) -> li
     return outputs
 
 
+_drives: dict[tuple[int, int], list[dict]] = {}
+
+
+def shared_drive(cfg, seed: int, n: int = 3) -> list[dict]:
+    """A drive that several tests send (under stream IDs of their own); never changed."""
+    if (seed, n) not in _drives:
+        _drives[seed, n] = drive(cfg, seed=seed, n=n, start=1_700_000_000.0 + 7 * seed)
+    return _drives[seed, n]
+
+
+_references: dict[tuple[int, int], list[dict]] = {}
+
+
+def shared_reference(runtime, frames: list[dict]) -> list[dict]:
+    """``reference`` of a shared drive, computed once per runtime."""
+    key = (id(runtime), id(frames))
+    if key not in _references:
+        _references[key] = reference(runtime, frames)
+    return _references[key]
+
+
 def sigmoid(x: np.ndarray) -> np.ndarray:
     return 1 / (1 + np.exp(-x.astype(np.float64)))
 
@@ -227,7 +248,7 @@ def interleave(base: str, runtime, streams: int, frames: int) -> dict[str, list[
     """Run ``streams`` streams at once over HTTP (one thread each), check every answer against the
     runtime run alone on each stream, and return the answers."""
     cfg = runtime.config
-    drives = {f"veh-{i}": drive(cfg, seed=i, n=frames, start=1_700_000_000.0 + 7 * i) for i in range(streams)}
+    drives = {f"veh-{i}": shared_drive(cfg, seed=i, n=frames) for i in range(streams)}
 
     def run(stream_id: str) -> list[dict]:
         with client(base) as http:
@@ -242,7 +263,8 @@ def interleave(base: str, runtime, streams: int, frames: int) -> dict[str, list[
     with ThreadPoolExecutor(streams) as pool:
         answers = dict(zip(drives, pool.map(run, drives), strict=True))
     for stream_id, frames_of_stream in drives.items():
-        for k, (answer, out) in enumerate(zip(answers[stream_id], reference(runtime, frames_of_stream), strict=True)):
+        expected = shared_reference(runtime, frames_of_stream)
+        for k, (answer, out) in enumerate(zip(answers[stream_id], expected, strict=True)):
             assert (answer["stream_id"], answer["frame_index"]) == (stream_id, k)
             memory = {"frames": min(k, cfg.memory_frames), "reset": k == 0, "reason": "new" if k == 0 else None}
             assert answer["memory"] == memory
@@ -276,7 +298,7 @@ def test_an_exported_batch_1_graph_serves_streams_one_at_a_time(tmp_path):
 
 def test_bad_frames_are_refused_and_leave_the_memory_as_it_was(server, runtime):
     cfg = runtime.config
-    frames = drive(cfg, seed=10, n=3)
+    frames = shared_drive(cfg, seed=1)
     good = frames[1]
     with client(server) as http:
         assert http.put("/v1/streams/veh-bad", json=rig(cfg.image_width, cfg.image_height)).status_code == 201
@@ -309,7 +331,7 @@ def test_bad_frames_are_refused_and_leave_the_memory_as_it_was(server, runtime):
         stream = http.get("/v1/streams/veh-bad").json()
         assert (stream["frames"], stream["last_timestamp"]) == (2, good["meta"]["timestamp"])
         answers.append(post(http, "veh-bad", parts(cfg, frames[2])).json())
-    for answer, out in zip(answers, reference(runtime, frames), strict=True):
+    for answer, out in zip(answers, shared_reference(runtime, frames), strict=True):
         assert_answer_matches(answer, out, cfg)
 
 
@@ -389,7 +411,7 @@ def test_tritonclient_runs_a_sequence_over_the_open_inference_protocol(server, r
     from tritonclient.utils import InferenceServerException
 
     cfg = runtime.config
-    frames = drive(cfg, seed=40, n=3)
+    frames = shared_drive(cfg, seed=0)
     cameras = {c.name: c for c in camera_rig(cfg.image_width, cfg.image_height)}
     rig_arrays = {
         "intrinsics": np.stack([cameras[c].intrinsics for c in cfg.cameras]).astype(np.float32)[None],
@@ -422,7 +444,7 @@ def test_tritonclient_runs_a_sequence_over_the_open_inference_protocol(server, r
     metadata = triton_client.get_model_metadata("drivemamba", headers=dict(auth))
     assert {i["name"] for i in metadata["inputs"]} >= {"images", "ego_to_global", "timestamp"}
 
-    expected = reference(runtime, frames)
+    expected = shared_reference(runtime, frames)
     for k, frame in enumerate(frames):
         result = triton_client.infer(
             "drivemamba",
@@ -456,7 +478,7 @@ def test_tritonclient_over_grpc_streams_a_sequence_and_gets_the_runtime_results(
     import tritonclient.grpc as triton
 
     cfg = runtime.config
-    frames = drive(cfg, seed=50, n=3)
+    frames = shared_drive(cfg, seed=0)
     cameras = {c.name: c for c in camera_rig(cfg.image_width, cfg.image_height)}
     rig_arrays = {
         "intrinsics": np.stack([cameras[c].intrinsics for c in cfg.cameras]).astype(np.float32)[None],
@@ -487,7 +509,7 @@ def test_tritonclient_over_grpc_streams_a_sequence_and_gets_the_runtime_results(
     with pytest.raises(triton.InferenceServerException, match="bearer token"):
         grpc_client.get_model_metadata("drivemamba")
 
-    expected = reference(runtime, frames)
+    expected = shared_reference(runtime, frames)
     first = grpc_client.infer(
         "drivemamba", inputs(frames[0], True), sequence_id=90, sequence_start=True, headers=metadata
     )
