@@ -139,6 +139,7 @@ class RequestContext:
                 ]
             await send(message)
 
+        self.metrics.in_flight.inc()
         try:
             refusal = self._refusal(scope, headers, request_id)
             if refusal is not None:
@@ -149,6 +150,7 @@ class RequestContext:
             else:
                 await self.app(scope, self._limited(receive), send_with_id)
         finally:
+            self.metrics.in_flight.dec()
             route = scope.get("route")
             route_path = getattr(route, "path", "unmatched")
             seconds = time.perf_counter() - started

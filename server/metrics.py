@@ -1,7 +1,8 @@
 """Prometheus metrics of one server, in a registry of its own (so that apps built in one process,
 as tests do, never collide), exposed at ``/metrics``.
 
-- ``drivemamba_requests_total{method, route, status}`` and ``drivemamba_request_seconds{route}``;
+- ``drivemamba_requests_total{method, route, status}``, ``drivemamba_request_seconds{route}`` and
+  ``drivemamba_requests_in_flight``;
 - ``drivemamba_stage_seconds{stage}``: decode, queue, inference, postprocess, total per frame;
 - ``drivemamba_streams`` (registered), ``drivemamba_stream_memory_bytes``,
   ``drivemamba_streams_expired_total``, ``drivemamba_stream_resets_total{reason}``;
@@ -34,6 +35,7 @@ class Metrics:
         self.registry = CollectorRegistry()
         r = self.registry
         self.requests = Counter("drivemamba_requests", "HTTP requests", ["method", "route", "status"], registry=r)
+        self.in_flight = Gauge("drivemamba_requests_in_flight", "HTTP requests being answered", registry=r)
         self.request_seconds = Histogram(
             "drivemamba_request_seconds", "HTTP request latency", ["route"], buckets=LATENCY_BUCKETS, registry=r
         )

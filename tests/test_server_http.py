@@ -46,9 +46,9 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def running_server(folder: Path, flags: dict[str, str], port: int = 0, grpc_port: int = 0) -> Iterator[str]:
-    """``python -m drivemamba.server`` with ``flags`` (on free ports unless given), until it is ready; its URL."""
-    port, grpc_port = port or free_port(), grpc_port or free_port()
+def running_server(folder: Path, flags: dict[str, str], grpc_port: int = 0) -> Iterator[tuple[str, subprocess.Popen]]:
+    """``python -m drivemamba.server`` with ``flags`` on free ports, once it is ready: its URL and process."""
+    port, grpc_port = free_port(), grpc_port or free_port()
     log_path = folder / "server.log"
     ports = ["--port", str(port), "--grpc-port", str(grpc_port)]
     command = [sys.executable, "-m", "drivemamba.server", *ports, *[x for kv in flags.items() for x in kv]]
@@ -67,7 +67,7 @@ def running_server(folder: Path, flags: dict[str, str], port: int = 0, grpc_port
             except httpx.TransportError:
                 pass
             time.sleep(0.3)
-        yield base
+        yield base, process
     finally:
         process.terminate()
         try:
@@ -99,7 +99,7 @@ def server(tmp_path_factory, grpc_port):
         "--max-queue-delay-ms": "50",
         "--warmup-frames": "1",
     }
-    with running_server(tmp_path_factory.mktemp("server"), flags, grpc_port=grpc_port) as base:
+    with running_server(tmp_path_factory.mktemp("server"), flags, grpc_port=grpc_port) as (base, _):
         yield base
 
 
@@ -289,7 +289,7 @@ def test_an_exported_batch_1_graph_serves_streams_one_at_a_time(tmp_path):
     path = export_onnx(model, tmp_path / "test.onnx", batch_size=1, model_name="test-onnx")
     runtime = OnnxRuntime(path, threads=1)
     flags = {"--onnx": str(path), "--threads": "1", "--token": TOKEN, "--max-batch": "4", "--warmup-frames": "1"}
-    with running_server(tmp_path, flags) as base:
+    with running_server(tmp_path, flags) as (base, _):
         answers = interleave(base, runtime, streams=2, frames=3)
     assert {a["batch_size"] for frames in answers.values() for a in frames} == {1}
     model_info = answers["veh-0"][0]["model"]
@@ -542,7 +542,7 @@ def test_32_streams_for_20_seconds_without_errors_leaks_or_growth(tmp_path, runt
     flags = {"--variant": "test", "--threads": "1", "--token": TOKEN, "--max-streams": "40", "--max-batch": "8"}
     drives = {f"load-{i}": drive(cfg, seed=100 + i, n=12) for i in range(streams)}
     bodies = {s: [parts(cfg, frame) for frame in frames] for s, frames in drives.items()}
-    with running_server(tmp_path, flags) as base:
+    with running_server(tmp_path, flags) as (base, _):
         start = time.monotonic()
 
         def run(stream_id: str) -> list[dict]:
@@ -576,3 +576,20 @@ def test_32_streams_for_20_seconds_without_errors_leaks_or_growth(tmp_path, runt
         got = answers[stream_id]
         for answer, out in zip(got, reference(runtime, drives[stream_id][: len(got)]), strict=True):
             assert_answer_matches(answer, out, cfg)
+
+
+def test_shutdown_finishes_the_frame_in_flight(tmp_path, runtime):
+    cfg = runtime.config
+    frame = shared_drive(cfg, seed=0)[0]
+    flags = {"--variant": "test", "--threads": "1", "--warmup-frames": "0", "--graceful-shutdown-s": "30"}
+    with running_server(tmp_path, flags) as (base, process), httpx.Client(base_url=base, timeout=60) as http:
+        http.put("/v1/streams/last", json=rig(cfg.image_width, cfg.image_height))
+        with ThreadPoolExecutor(1) as pool:
+            answer = pool.submit(post, http, "last", parts(cfg, frame))
+            deadline = time.monotonic() + 30
+            while metric(base, "drivemamba_requests_in_flight") < 2:  # this /metrics request and the frame
+                assert time.monotonic() < deadline and not answer.done()
+                time.sleep(0.01)
+            process.terminate()  # SIGTERM while the frame runs: uvicorn stops accepting, the frame finishes
+            response = answer.result()
+    assert response.status_code == 200 and response.json()["frame_index"] == 0
