@@ -3,7 +3,8 @@
 For each variant, one randomly initialised model (seeded) runs the same stream of example
 frames through every runtime, one runtime after the other in one process; the table gives
 the median milliseconds per frame after a warm-up, and each runtime's speed-up over torch
-eager. The ONNX file is exported once per variant and seed and cached under
+eager. onnxruntime runs two exports: the plain-operations scan (stock onnxruntime) and the fused scan
+node (``export.fused_scan``). The ONNX files are exported once per variant, seed and scan and cached under
 ``~/.cache/drivemamba/onnx`` (``$DRIVEMAMBA_CACHE_DIR``), since export takes minutes.
 """
 
@@ -23,18 +24,20 @@ from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba, example_frame
 
 
-def cached_export(model: DriveMamba, variant: str, seed: int) -> Path:
+def cached_export(model: DriveMamba, variant: str, seed: int, scan: str = "plain") -> Path:
     """The model's ONNX file, exported on first use and kept in the cache."""
     from drivemamba import __version__
     from drivemamba.export.onnx_export import export_onnx
 
     root = Path(os.environ.get("DRIVEMAMBA_CACHE_DIR") or Path.home() / ".cache" / "drivemamba") / "onnx"
-    source = "".join(Path(__file__).parents[1].joinpath(p).read_text() for p in ("model/drivemamba.py", "model/ssm.py"))
+    package = Path(__file__).parents[1]
+    source = "".join(p.read_text() for p in sorted([*package.glob("model/*.py"), *package.glob("export/*.py")]))
     key = hashlib.sha256((model.cfg.to_json() + __version__ + source).encode()).hexdigest()[:12]
-    path = root / f"{variant}-seed{seed}-{key}.onnx"
+    path = root / f"{variant}-seed{seed}-{scan}-{key}.onnx"
     if not path.exists():
-        export_onnx(model, path.with_suffix(".partial.onnx"), model_name=f"{variant}-random-{seed}")
-        path.with_suffix(".partial.onnx").rename(path)
+        partial = path.with_suffix(".partial.onnx")
+        export_onnx(model, partial, model_name=f"{variant}-random-{seed}", scan=scan)
+        partial.rename(path)
     return path
 
 
@@ -64,7 +67,8 @@ def run(variants: Sequence[str], frames: int, warmup: int, compile: bool, seed: 
         runtimes: dict[str, Runtime] = {"torch eager": TorchRuntime(model)}
         if compile:
             runtimes["torch.compile"] = TorchRuntime(model, compile=True)
-        runtimes["onnxruntime"] = OnnxRuntime(cached_export(model, variant, seed), threads=threads)
+        runtimes["onnxruntime (plain scan)"] = OnnxRuntime(cached_export(model, variant, seed, "plain"), threads)
+        runtimes["onnxruntime (fused scan)"] = OnnxRuntime(cached_export(model, variant, seed, "fused"), threads)
         seconds = {name: time_runtime(rt, frames, warmup) for name, rt in runtimes.items()}
         rows.append((variant, seconds))
     table = Table(title=f"runtimes, batch 1, {threads} threads: median ms per frame (x torch eager)")

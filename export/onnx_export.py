@@ -60,17 +60,34 @@ def graph_output_names(cfg: DriveMambaConfig) -> list[str]:
     return names(output_spec(cfg)) + [NEXT + n for n in names(state_spec(cfg))]
 
 
-def export_onnx(model: DriveMamba, path: str | Path, batch_size: int = 1, model_name: str = "drivemamba") -> Path:
-    """Write ``model``'s per-frame step as an ONNX file; returns its path."""
+SCANS = ("plain", "fused")
+
+
+def export_onnx(
+    model: DriveMamba, path: str | Path, batch_size: int = 1, model_name: str = "drivemamba", scan: str = "plain"
+) -> Path:
+    """Write ``model``'s per-frame step as an ONNX file; returns its path.
+
+    ``scan="plain"``: the scan in plain operators (stock onnxruntime runs the file);
+    ``scan="fused"``: each scan one ``ai.onnx.contrib::SelectiveScan`` node (``fused_scan``).
+    """
     import onnx
+
+    if scan not in SCANS:
+        raise ValueError(f"scan must be one of {SCANS}, got {scan!r}")
+    translations = {}
+    if scan == "fused":
+        from drivemamba.export.fused_scan import onnx_translation_table
+
+        translations = onnx_translation_table()
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     cfg = model.cfg
-    # The exported graph uses the plain-operations scan whatever the model was built with.
+    # The exported graph uses the scan form asked for, whatever the model was built with.
     backends = {m: m.backend for m in model.modules() if hasattr(m, "backend") and hasattr(m, "in_proj")}
     for m in backends:
-        m.backend = "chunked"
+        m.backend = "chunked" if scan == "plain" else "fused_op"
     was_training = model.training
     model.eval()
     try:
@@ -92,6 +109,7 @@ def export_onnx(model: DriveMamba, path: str | Path, batch_size: int = 1, model_
                 # patterns across thousands of nodes) for what onnxruntime's own graph
                 # optimisation does again at load; it is left to onnxruntime.
                 optimize=False,
+                custom_translation_table=translations or None,
             )
         seconds = time.perf_counter() - start
     finally:
@@ -107,6 +125,7 @@ def export_onnx(model: DriveMamba, path: str | Path, batch_size: int = 1, model_
         "drivemamba.detection_classes": json.dumps(list(cfg.detection_classes)),
         "drivemamba.map_classes": json.dumps(list(cfg.map_classes)),
         "drivemamba.batch_size": str(batch_size),
+        "drivemamba.scan": scan,
         "drivemamba.export_seconds": f"{seconds:.1f}",
     }
     del proto.metadata_props[:]

@@ -83,14 +83,19 @@ class OnnxRuntime(Runtime):
     def __init__(self, path: str | Path, threads: int | None = None, spinning: bool = False) -> None:
         import onnxruntime as ort
 
-        from drivemamba.export.onnx_export import NEXT
+        from drivemamba.export.onnx_export import NEXT, read_metadata
 
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.intra_op_num_threads = threads or torch.get_num_threads()
         options.inter_op_num_threads = 1
+        options.log_severity_level = 3  # errors only: its constant-folding notes are not for users
         options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+        if read_metadata(path).get("drivemamba.scan") == "fused":  # the fused scan's kernel
+            from drivemamba.export.fused_scan import register_onnxruntime_kernel
+
+            options.register_custom_ops_library(register_onnxruntime_kernel())
         start = time.perf_counter()
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         load_seconds = time.perf_counter() - start
@@ -102,7 +107,12 @@ class OnnxRuntime(Runtime):
             runtime="onnxruntime",
             config=cfg,
             batch_size=int(meta["drivemamba.batch_size"]),
-            extra={"path": str(path), "load_seconds": load_seconds, "threads": options.intra_op_num_threads},
+            extra={
+                "path": str(path),
+                "load_seconds": load_seconds,
+                "threads": options.intra_op_num_threads,
+                "scan": meta.get("drivemamba.scan", "plain"),
+            },
         )
         self._inputs = [i.name for i in self.session.get_inputs()]
         self._outputs = [o.name for o in self.session.get_outputs()]

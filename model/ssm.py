@@ -19,6 +19,8 @@ Backends (``available_backends()`` lists those usable here):
 - ``native``: a fused C kernel for the CPU with its own backward kernel (``ssm_native``).
 - ``cuda``: mamba_ssm's kernel, where mamba_ssm imports and the tensors are on a GPU.
 - ``auto``: ``cuda`` for GPU tensors when present, else ``native`` on the CPU, else ``chunked``.
+- ``fused_op``: the native scan as one opaque torch operator, which export turns into one ONNX
+  node for runtimes with a fused kernel (``drivemamba.export.fused_scan``); forward only.
 
 Training may use ``chunked`` (autograd) or ``native`` (custom backward); both are tested
 against the reference's gradients.
@@ -280,6 +282,12 @@ def selective_scan(
         from drivemamba.model import ssm_native
 
         return ssm_native.selective_scan_native(*args)
+    if backend == "fused_op":  # one opaque operator, for export to a runtime with a fused kernel
+        from drivemamba.export import fused_scan  # registers torch.ops.drivemamba.selective_scan
+
+        if D is None or z is None or delta_bias is None:
+            raise ValueError("the fused_op backend needs D, z and delta_bias")
+        return fused_scan.selective_scan_op(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
     if backend == "cuda":
         fn = _cuda_scan()
         if fn is None or not u.is_cuda:

@@ -19,16 +19,21 @@ RTOL, ATOL = 1e-3, 1e-3
 COMPARED = ("boxes", "agent_logits", "motion", "map_points", "map_logits", "plan", "plan_commanded", "depth")
 
 
-def exported(variant: str, tmp_path_factory) -> tuple[DriveMamba, str]:
+def exported(variant: str, tmp_path_factory, scan: str = "plain") -> tuple[DriveMamba, str]:
     torch.manual_seed(0)
     model = DriveMamba(DriveMambaConfig.variant(variant)).eval()
-    path = export_onnx(model, tmp_path_factory.mktemp("onnx") / f"{variant}.onnx", model_name=f"{variant}-test")
-    return model, str(path)
+    path = tmp_path_factory.mktemp("onnx") / f"{variant}-{scan}.onnx"
+    return model, str(export_onnx(model, path, model_name=f"{variant}-test", scan=scan))
 
 
 @pytest.fixture(scope="module")
 def test_export(tmp_path_factory):
     return exported("test", tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def test_export_fused(tmp_path_factory):
+    return exported("test", tmp_path_factory, scan="fused")
 
 
 def moving_frames(cfg, n):
@@ -70,6 +75,18 @@ def test_the_file_is_valid_and_carries_its_metadata(test_export):
 
 def test_onnxruntime_and_torch_agree_over_five_streamed_frames(test_export):
     assert_runtimes_agree(*test_export)
+
+
+def test_the_fused_scan_is_one_node_per_scan_and_agrees_with_torch(test_export_fused):
+    model, path = test_export_fused
+    proto = onnx.load(path)
+    scans = [n for n in proto.graph.node if n.op_type == "SelectiveScan"]
+    cfg = model.cfg
+    layers = sum(x for x in (cfg.use_vcl, cfg.use_ltf, cfg.use_trm))
+    assert len(scans) == 2 * layers * cfg.num_layers  # two directions per B-Mamba layer
+    assert {n.domain for n in scans} == {"ai.onnx.contrib"}
+    assert read_metadata(path)["drivemamba.scan"] == "fused"
+    assert_runtimes_agree(model, path)
 
 
 @pytest.mark.slow
