@@ -19,11 +19,12 @@ $(VENV)/.installed: pyproject.toml Makefile
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	touch $@
 
-# The server on the embedded default model lands with issue 5; until then this sets up the
-# environment and shows the commands that exist.
+# The server. Its default model is the embedded one; until the trained default model is built
+# (see README, "Status"), it serves the nano variant with random weights: SERVE_ARGS overrides
+# (for example SERVE_ARGS="--onnx model.onnx" or SERVE_ARGS="--checkpoint RUN").
+SERVE_ARGS ?= --variant nano
 serve: install
-	$(BIN)/drivemamba --help
-	@echo "drivemamba serve (REST + gRPC on the embedded model) is not built yet: see README."
+	$(BIN)/drivemamba serve $(SERVE_ARGS)
 
 test: install
 	$(BIN)/ruff check .

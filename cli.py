@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "drivemamba.data.commands",
     "drivemamba.train.commands",
     "drivemamba.export.commands",
+    "drivemamba.server.commands",
     "drivemamba.bench.commands",
 )
 
