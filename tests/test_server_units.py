@@ -252,7 +252,8 @@ async def submit_all(batcher: Batcher, keys: list[str]) -> list:
 
 
 @pytest.mark.parametrize(
-    ("graph_batch", "keys", "batches"), [(None, "abc", [3]), (None, "aab", [2, 1]), (1, "abc", [1, 1, 1])]
+    ("graph_batch", "keys", "batches"),
+    [(None, "abc", [3]), (None, "aab", [2, 1]), (1, "abc", [1, 1, 1]), (4, "abc", [4])],  # 4: padded
 )
 def test_the_batcher_batches_streams_at_most_one_frame_each(graph_batch, keys, batches):
     runtime = AddOne(graph_batch)
