@@ -13,7 +13,7 @@ under ``/v2`` (``kserve.py``).
 
 Around every request, ``RequestContext`` (plain ASGI, outermost) gives it an ID (the client's
 ``X-Request-ID`` or a new one, echoed back), refuses a body over the limit with 413 before the
-app reads it, checks the bearer token when one is set (all but ``/healthz`` and ``/readyz``),
+app reads it, checks the bearer token when one is set (all but the health endpoints),
 and records the metrics and a JSON log line. Every error is ``{"error": {"code", "message",
 "request_id"}}`` (under ``/v2``: the protocol's ``{"error": "message"}``).
 """
@@ -57,7 +57,7 @@ from drivemamba.server.settings import ServerSettings
 
 log = logging.getLogger("drivemamba.server")
 
-OPEN_PATHS = frozenset({"/healthz", "/readyz"})  # no bearer token needed
+OPEN_PATHS = frozenset({"/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"})  # no bearer token needed
 PROBE_PATHS = OPEN_PATHS | {"/metrics"}  # logged at debug level only
 REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 DRAIN_FACTOR = 8  # an oversize body up to this many times the limit is read and dropped, so the client sees the 413
@@ -168,7 +168,8 @@ class RequestContext:
     def _refusal(self, scope: Scope, headers: dict[str, str], request_id: str) -> JSONResponse | None:
         if self.token and scope["path"] not in OPEN_PATHS:
             scheme, _, given = headers.get("authorization", "").partition(" ")
-            if scheme.lower() != "bearer" or not secrets.compare_digest(given.strip(), self.token):
+            expected = self.token.encode()
+            if scheme.lower() != "bearer" or not secrets.compare_digest(given.strip().encode("latin-1"), expected):
                 return error_response(
                     401,
                     "unauthorized",

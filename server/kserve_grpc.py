@@ -97,7 +97,8 @@ class InferenceService(service_pb2_grpc.GRPCInferenceServiceServicer):
             if self.token:
                 given = dict(context.invocation_metadata()).get("authorization", "")
                 scheme, _, value = given.partition(" ")
-                if scheme.lower() != "bearer" or not secrets.compare_digest(value.strip(), self.token):
+                expected = self.token.encode()
+                if scheme.lower() != "bearer" or not secrets.compare_digest(value.strip().encode(), expected):
                     raise errors.ServerError(401, "unauthorized", "a bearer token is required")
             if name is not None:
                 check_model(self.plane, name, version)

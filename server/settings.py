@@ -25,7 +25,7 @@ class ServerSettings(BaseSettings):
     host: str = Field("127.0.0.1", description="address to listen on")
     port: int = Field(8000, ge=0, le=65535, description="TCP port of HTTP (REST and KServe v2)")
     grpc_port: int = Field(8001, ge=0, le=65535, description="TCP port of KServe v2 over gRPC (0: no gRPC)")
-    token: str | None = Field(None, description="bearer token required on every endpoint but /healthz and /readyz")
+    token: str | None = Field(None, description="bearer token required on every endpoint but the health ones")
     max_body_mb: float = Field(32.0, gt=0, description="largest request body accepted, MiB (413 beyond)")
     log_level: str = Field("info", description="log level of the server's JSON-line logs")
     graceful_shutdown_s: float = Field(10.0, ge=0, description="seconds to finish in-flight requests on shutdown")

@@ -402,6 +402,10 @@ def test_limits_token_request_ids_streams_and_metrics(server):
 
     assert_error(httpx.get(f"{server}/v1/streams"), 401, "unauthorized")
     assert_error(httpx.get(f"{server}/metrics", headers={"Authorization": "Bearer wrong"}), 401)
+    assert_error(
+        httpx.get(f"{server}/metrics", headers={"Authorization": "Bearer \u00e9t\u00e9".encode("latin-1")}), 401
+    )
+    assert httpx.get(f"{server}/v2/health/live").status_code == 200
     assert httpx.get(f"{server}/healthz").json()["status"] == "ok"
     assert httpx.get(f"{server}/readyz").json()["status"] == "ready"
 
