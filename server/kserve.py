@@ -26,11 +26,12 @@ from __future__ import annotations
 import json
 import re
 import uuid
+from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
-from pydantic import ValidationError
+from pydantic import BaseModel, Field, ValidationError
 
 from drivemamba import __version__
 from drivemamba.server import errors
@@ -85,6 +86,14 @@ def check_model(plane: DataPlane, name: str, version: str | None = None) -> None
     plane.require_ready()
     if name not in (MODEL_ALIAS, plane.runtime.info.name) or version not in (None, "", MODEL_VERSION):
         raise errors.not_found(f"no model {name!r}" + (f" version {version!r}" if version else ""))
+
+
+def check_outputs(plane: DataPlane, names: list[str]) -> None:
+    """400 for an output the model does not have (before anything runs)."""
+    known = [t["name"] for t in model_outputs(plane)]
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise errors.bad_request(f"unknown outputs {unknown}; the model has {known}")
 
 
 def kserve_router(plane: DataPlane) -> APIRouter:
@@ -158,9 +167,9 @@ def kserve_router(plane: DataPlane) -> APIRouter:
     async def infer(request: Request, name: str, version: str | None = None) -> Response:
         model(name, version)
         header, tensors = _read_request(await request.body(), request.headers.get(HEADER_LENGTH))
-        parameters = header.get("parameters") or {}
-        run, stream_id = await run_request(plane, tensors, parameters)
-        return _answer(header, name, run, stream_id, parameters)
+        check_outputs(plane, [o.name for o in header.outputs or []])
+        run, stream_id = await run_request(plane, tensors, header.parameters)
+        return _answer(header, name, run, stream_id)
 
     return router
 
@@ -168,32 +177,56 @@ def kserve_router(plane: DataPlane) -> APIRouter:
 # --- requests -------------------------------------------------------------------------------------
 
 
-def _read_request(body: bytes, header_length: str | None) -> tuple[dict, dict[str, np.ndarray]]:
+class _Tensor(BaseModel):
+    name: str
+    datatype: str
+    shape: list[Annotated[int, Field(ge=0, le=1 << 31)]]
+    parameters: dict[str, Any] = {}
+    data: Any = None
+
+
+class _Output(BaseModel):
+    name: str
+    parameters: dict[str, Any] = {}
+
+
+class InferRequest(BaseModel):
+    """The JSON header of an inference request."""
+
+    id: str | None = None
+    parameters: dict[str, Any] = {}
+    inputs: list[_Tensor]
+    outputs: list[_Output] | None = None
+
+
+def _read_request(body: bytes, header_length: str | None) -> tuple[InferRequest, dict[str, np.ndarray]]:
     """The JSON header and the input tensors, from JSON data or the binary extension."""
     try:
         size = int(header_length) if header_length is not None else len(body)
         if not 0 <= size <= len(body):
             raise ValueError(f"{HEADER_LENGTH} is {size}, the body {len(body)} bytes")
-        header = json.loads(body[:size])
-        if not isinstance(header, dict) or not isinstance(header.get("inputs"), list):
-            raise ValueError("the request needs an 'inputs' list")
-    except (ValueError, UnicodeDecodeError) as error:
+        header = InferRequest.model_validate_json(body[:size])
+    except ValidationError as error:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'body'}: {e['msg']}" for e in error.errors())
+        raise errors.bad_request(f"not an inference request: {problems}") from None
+    except ValueError as error:
         raise errors.bad_request(f"not an inference request: {error}") from None
     binary, offset, tensors = body[size:], 0, {}
-    for entry in header["inputs"]:
+    for entry in header.inputs:
         try:
-            name, datatype, shape = entry["name"], entry["datatype"], [int(d) for d in entry["shape"]]
-            dtype = np.dtype(DATATYPES[datatype])
-            length = (entry.get("parameters") or {}).get("binary_data_size")
+            dtype = np.dtype(DATATYPES[entry.datatype])
+            length = entry.parameters.get("binary_data_size")
             if length is not None:
-                raw = binary[offset : offset + int(length)]
-                offset += int(length)
-                array = np.frombuffer(raw, dtype=dtype).reshape(shape)
+                length = int(length)
+                if not 0 <= length <= len(binary) - offset:
+                    raise ValueError(f"binary_data_size {length} runs past the body")
+                array = np.frombuffer(binary[offset : offset + length], dtype=dtype).reshape(entry.shape)
+                offset += length
             else:
-                array = np.asarray(entry["data"], dtype=dtype).reshape(shape)
-        except (KeyError, TypeError, ValueError) as error:
-            raise errors.bad_request(f"input {entry.get('name')!r}: {type(error).__name__}: {error}") from None
-        tensors[name] = array
+                array = np.asarray(entry.data, dtype=dtype).reshape(entry.shape)
+        except (KeyError, TypeError, ValueError, OverflowError) as error:
+            raise errors.bad_request(f"input {entry.name!r}: {type(error).__name__}: {error}") from None
+        tensors[entry.name] = array
     return header, tensors
 
 
@@ -284,16 +317,11 @@ async def run_request(plane: DataPlane, tensors: dict[str, np.ndarray], paramete
 # --- answers --------------------------------------------------------------------------------------
 
 
-def _answer(header: dict, name: str, run: FrameRun, stream_id: str, parameters: dict) -> Response:
-    requested = header.get("outputs")
-    names = [o["name"] for o in requested] if requested else list(run.outputs)
-    unknown = [n for n in names if n not in run.outputs]
-    if unknown:
-        raise errors.bad_request(f"unknown outputs {unknown}; the model has {list(run.outputs)}")
+def _answer(header: InferRequest, name: str, run: FrameRun, stream_id: str) -> Response:
+    parameters = header.parameters
+    names = [o.name for o in header.outputs] if header.outputs else list(run.outputs)
     binary_default = bool(parameters.get("binary_data_output"))
-    binary_of = {
-        o["name"]: bool((o.get("parameters") or {}).get("binary_data", binary_default)) for o in requested or []
-    }
+    binary_of = {o.name: bool(o.parameters.get("binary_data", binary_default)) for o in header.outputs or []}
     outputs, blobs = [], []
     for output_name in names:
         array = np.ascontiguousarray(run.outputs[output_name][None])
@@ -317,8 +345,8 @@ def _answer(header: dict, name: str, run: FrameRun, stream_id: str, parameters: 
             "stream_id": stream_id,
         },
     }
-    if "id" in header:
-        body["id"] = header["id"]
+    if header.id is not None:
+        body["id"] = header.id
     if not blobs:
         return JSONResponse(body)
     text = json.dumps(body).encode()

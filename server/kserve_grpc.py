@@ -30,6 +30,7 @@ from drivemamba.server.kserve import (
     MODEL_VERSION,
     NAMES_OF,
     check_model,
+    check_outputs,
     model_inputs,
     model_outputs,
     platform,
@@ -172,11 +173,9 @@ class InferenceService(service_pb2_grpc.GRPCInferenceServiceServicer):
     async def _infer(self, request: service_pb2.ModelInferRequest) -> service_pb2.ModelInferResponse:
         check_model(self.plane, request.model_name, request.model_version)
         parameters = _parameters(request.parameters)
+        check_outputs(self.plane, [o.name for o in request.outputs])
         run, stream_id = await run_request(self.plane, _tensors(request), parameters)
         names = [o.name for o in request.outputs] or list(run.outputs)
-        unknown = [n for n in names if n not in run.outputs]
-        if unknown:
-            raise errors.bad_request(f"unknown outputs {unknown}; the model has {list(run.outputs)}")
         response = service_pb2.ModelInferResponse(model_name=request.model_name, model_version=MODEL_VERSION)
         response.id = request.id
         for name in names:

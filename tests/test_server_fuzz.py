@@ -123,3 +123,36 @@ def test_frames_with_extreme_but_valid_values_are_answered(client, step, transla
     response = client.post("/v1/streams/fz/frames", files=files, params={"top_k": 2})
     assert_sound(response)
     assert response.status_code == 200
+
+
+def v2_request(inputs, parameters, outputs) -> dict:
+    return {"inputs": inputs, "parameters": parameters, "outputs": outputs}
+
+
+valid_inputs = [
+    {"name": "timestamp", "datatype": "FP64", "shape": [1], "data": [1.0]},
+    {"name": "ego_to_global", "datatype": "FP64", "shape": [1, 4, 4], "data": np.eye(4).ravel().tolist()},
+]
+
+
+@FUZZ
+@given(
+    body=json_values
+    | st.builds(
+        v2_request,
+        st.lists(json_values, max_size=3) | replacements.map(lambda r: perturbed(valid_inputs, r)),
+        json_values | st.fixed_dictionaries({"sequence_id": json_values, "sequence_start": json_values}),
+        json_values | st.lists(st.fixed_dictionaries({"name": json_values}), max_size=2),
+    ),
+    binary=st.none() | st.tuples(st.integers(-5, 10**6), st.binary(max_size=32)),
+)
+def test_kserve_requests(client, body, binary):
+    content = json.dumps(body).encode()
+    headers = {"Content-Type": "application/json"}
+    if binary is not None:
+        headers["Inference-Header-Content-Length"] = str(binary[0])
+        content += binary[1]
+    response = client.post("/v2/models/drivemamba/infer", content=content, headers=headers)
+    assert response.status_code < 500, response.text
+    if response.status_code >= 400:
+        assert isinstance(response.json()["error"], str)
