@@ -19,6 +19,7 @@ from drivemamba import __version__
 COMMAND_MODULES = (
     "drivemamba.data.commands",
     "drivemamba.train.commands",
+    "drivemamba.eval.commands",
     "drivemamba.export.commands",
     "drivemamba.server.commands",
     "drivemamba.bench.commands",
