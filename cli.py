@@ -47,13 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     version = commands.add_parser("version", help="print the versions and the usable scan backends")
     version.set_defaults(func=_cmd_version)
     for module_name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as error:
-            if error.name != module_name:  # a real missing dependency, not a package without commands
-                raise
-            continue
-        module.register(commands)
+        importlib.import_module(module_name).register(commands)
     return parser
 
 
