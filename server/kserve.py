@@ -282,8 +282,11 @@ async def run_request(plane: DataPlane, tensors: dict[str, np.ndarray], paramete
                     for i, c in enumerate(cfg.cameras)
                 }
             )
+        meta.command_index()  # its range too, before a sequence start resets anything
     except ValidationError as error:
         raise errors.invalid("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in error.errors())) from None
+    except (ValueError, OverflowError) as error:  # a command that is no integer, or out of range
+        raise errors.invalid(f"command: {error}") from None
 
     stream_id = _sequence(parameters)
     alone = stream_id is None
