@@ -65,7 +65,7 @@ def serve(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "serve",
-        help="serve the model over HTTP (REST) with per-stream temporal memory",
+        help="serve the model (REST and KServe v2 over HTTP, and gRPC) with per-stream temporal memory",
         description="Serve DriveMamba. Model source: --onnx FILE, --checkpoint RUN or --variant NAME "
         "(random weights); none: the embedded default model.",
     )
