@@ -20,7 +20,7 @@ def _export(args: argparse.Namespace) -> int:
         model, name = DriveMamba(DriveMambaConfig.variant(args.variant)).eval(), f"{args.variant}-random-{args.seed}"
     else:
         raise SystemExit("give --checkpoint RUN (a trained model) or --variant NAME (random weights, for testing)")
-    path = export_onnx(model, args.out, batch_size=args.batch_size, model_name=args.name or name)
+    path = export_onnx(model, args.out, batch_size=args.batch_size, model_name=args.name or name, scan=args.scan)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     return 0
 
@@ -34,4 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", required=True, help="the .onnx file to write")
     parser.add_argument("--batch-size", type=int, default=1, help="streams per call (fixed in the graph)")
     parser.add_argument("--name", help="the model name stored in the file's metadata")
+    parser.add_argument(
+        "--scan",
+        choices=("plain", "fused"),
+        default="plain",
+        help="plain: the scan in stock operators (any onnxruntime); fused: one node per scan, run by "
+        "drivemamba's runtime with the native kernel (faster)",
+    )
     parser.set_defaults(func=_export)
