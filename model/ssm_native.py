@@ -117,12 +117,13 @@ def _lib() -> ctypes.CDLL:
     return lib
 
 
-def _ptr(t: Tensor) -> int:
-    return t.data_ptr()
-
-
-def _opt(t: Tensor | None) -> int | None:
+def _ptr(t: Tensor | None) -> int | None:
+    """A tensor's data pointer for ctypes; None (NULL) for an absent optional input."""
     return None if t is None else t.data_ptr()
+
+
+def _pointers(*tensors: Tensor | None) -> list[int | None]:
+    return [_ptr(t) for t in tensors]
 
 
 class _NativeScan(torch.autograd.Function):
@@ -135,23 +136,9 @@ class _NativeScan(torch.autograd.Function):
         out = torch.empty_like(u)
         keep_ypre = z is not None and any(ctx.needs_input_grad)
         ypre = torch.empty_like(u) if keep_ypre else None  # y before the gate, for dz
+        inputs = _pointers(u, delta, A, B, C, D, z, delta_bias)
         status = _lib().drivemamba_scan_fwd(
-            _ptr(u),
-            _ptr(delta),
-            _ptr(A),
-            _ptr(B),
-            _ptr(C),
-            _opt(D),
-            _opt(z),
-            _opt(delta_bias),
-            int(delta_softplus),
-            _ptr(out),
-            _opt(ypre),
-            batch,
-            d,
-            length,
-            A.shape[1],
-            torch.get_num_threads(),
+            *inputs, int(delta_softplus), *_pointers(out, ypre), batch, d, length, A.shape[1], torch.get_num_threads()
         )
         if status != 0:
             raise RuntimeError(f"native selective scan forward failed (status {status})")
@@ -172,31 +159,10 @@ class _NativeScan(torch.autograd.Function):
         dz = None if z is None else torch.empty_like(z)
         dbias = None if delta_bias is None else torch.zeros_like(delta_bias)
         parts = torch.zeros(2, threads, batch, length, n)  # per-thread dB and dC
+        inputs = _pointers(u, delta, A, B, C, D, z, delta_bias)
+        grads = _pointers(du, ddelta, dA, parts[0], parts[1], dD, dz, dbias)
         status = _lib().drivemamba_scan_bwd(
-            _ptr(u),
-            _ptr(delta),
-            _ptr(A),
-            _ptr(B),
-            _ptr(C),
-            _opt(D),
-            _opt(z),
-            _opt(delta_bias),
-            int(ctx.delta_softplus),
-            _opt(ypre),
-            _ptr(g),
-            _ptr(du),
-            _ptr(ddelta),
-            _ptr(dA),
-            _ptr(parts[0]),
-            _ptr(parts[1]),
-            _opt(dD),
-            _opt(dz),
-            _opt(dbias),
-            batch,
-            d,
-            length,
-            n,
-            threads,
+            *inputs, int(ctx.delta_softplus), *_pointers(ypre, g), *grads, batch, d, length, n, threads
         )
         if status != 0:
             raise RuntimeError(f"native selective scan backward failed (status {status})")
