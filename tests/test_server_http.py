@@ -8,16 +8,9 @@ Images travel as PNG, so the pixels the server decodes are the ones the referenc
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import socket
-import subprocess
-import sys
 import time
-from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import cv2
 import httpx
@@ -39,53 +32,13 @@ ALL = {"score_threshold": 0.0, "top_k": 1000}  # every query, so that each can b
 # --- the server and the reference ---------------------------------------------------------------
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@contextlib.contextmanager
-def running_server(folder: Path, flags: dict[str, str], grpc_port: int = 0) -> Iterator[tuple[str, subprocess.Popen]]:
-    """``python -m drivemamba.server`` with ``flags`` on free ports, once it is ready: its URL and process."""
-    port, grpc_port = free_port(), grpc_port or free_port()
-    log_path = folder / "server.log"
-    ports = ["--port", str(port), "--grpc-port", str(grpc_port)]
-    command = [sys.executable, "-m", "drivemamba.server", *ports, *[x for kv in flags.items() for x in kv]]
-    env = {k: v for k, v in os.environ.items() if not k.startswith("DRIVEMAMBA_")}
-    with open(log_path, "w") as log:
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 120
-        while True:
-            assert process.poll() is None, f"the server exited:\n{log_path.read_text()[-3000:]}"
-            assert time.monotonic() < deadline, f"the server never got ready:\n{log_path.read_text()[-3000:]}"
-            try:
-                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            time.sleep(0.3)
-        yield base, process
-    finally:
-        process.terminate()
-        try:
-            code = process.wait(30)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            code = process.wait()
-    # uvicorn re-raises the SIGTERM it handled, once the app has shut down
-    assert code in (0, -15) and "Application shutdown complete" in log_path.read_text(), log_path.read_text()[-3000:]
-
-
 @pytest.fixture(scope="module")
-def grpc_port() -> int:
+def grpc_port(free_port) -> int:
     return free_port()
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory, grpc_port):
+def server(tmp_path_factory, grpc_port, running_server):
     flags = {
         "--variant": "test",
         "--seed": "0",
@@ -281,7 +234,7 @@ def test_three_interleaved_streams_get_what_the_runtime_gives_each_alone(server,
 
 
 @pytest.mark.slow
-def test_an_exported_batch_1_graph_serves_streams_one_at_a_time(tmp_path):
+def test_an_exported_batch_1_graph_serves_streams_one_at_a_time(tmp_path, running_server):
     from drivemamba.export.onnx_export import export_onnx
     from drivemamba.export.runtime import OnnxRuntime
 
@@ -541,7 +494,7 @@ def metric(base: str, name: str) -> float:
 
 
 @pytest.mark.slow
-def test_32_streams_for_20_seconds_without_errors_leaks_or_growth(tmp_path, runtime):
+def test_32_streams_for_20_seconds_without_errors_leaks_or_growth(tmp_path, runtime, running_server):
     cfg, streams, seconds = runtime.config, 32, 20.0
     flags = {"--variant": "test", "--threads": "1", "--token": TOKEN, "--max-streams": "40", "--max-batch": "8"}
     drives = {f"load-{i}": drive(cfg, seed=100 + i, n=12) for i in range(streams)}
@@ -582,7 +535,7 @@ def test_32_streams_for_20_seconds_without_errors_leaks_or_growth(tmp_path, runt
             assert_answer_matches(answer, out, cfg)
 
 
-def test_shutdown_finishes_the_frame_in_flight(tmp_path, runtime):
+def test_shutdown_finishes_the_frame_in_flight(tmp_path, runtime, running_server):
     cfg = runtime.config
     frame = shared_drive(cfg, seed=0)[0]
     flags = {"--variant": "test", "--threads": "1", "--warmup-frames": "0", "--graceful-shutdown-s": "30"}

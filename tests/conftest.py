@@ -1,0 +1,67 @@
+"""Fixtures shared by test modules: a real server process on 127.0.0.1."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def running_server(folder: Path, flags: dict[str, str], grpc_port: int = 0) -> Iterator[tuple[str, subprocess.Popen]]:
+    """``python -m drivemamba.server`` with ``flags`` on free ports, once it is ready: its URL and process."""
+    port, grpc_port = free_port(), grpc_port or free_port()
+    log_path = folder / "server.log"
+    ports = ["--port", str(port), "--grpc-port", str(grpc_port)]
+    command = [sys.executable, "-m", "drivemamba.server", *ports, *[x for kv in flags.items() for x in kv]]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DRIVEMAMBA_")}
+    with open(log_path, "w") as log:
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            assert process.poll() is None, f"the server exited:\n{log_path.read_text()[-3000:]}"
+            assert time.monotonic() < deadline, f"the server never got ready:\n{log_path.read_text()[-3000:]}"
+            try:
+                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            time.sleep(0.3)
+        yield base, process
+    finally:
+        process.terminate()
+        try:
+            code = process.wait(30)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            code = process.wait()
+    # uvicorn re-raises the SIGTERM it handled, once the app has shut down
+    assert code in (0, -15) and "Application shutdown complete" in log_path.read_text(), log_path.read_text()[-3000:]
+
+
+@pytest.fixture(scope="session", name="free_port")
+def free_port_fixture() -> Callable[[], int]:
+    """A function giving a free TCP port on 127.0.0.1."""
+    return free_port
+
+
+@pytest.fixture(scope="session", name="running_server")
+def running_server_fixture() -> Callable:
+    """``running_server(folder, flags, grpc_port=0)``: a context manager serving on free ports."""
+    return running_server
