@@ -320,6 +320,18 @@ async def run_request(plane: DataPlane, tensors: dict[str, np.ndarray], paramete
 # --- answers --------------------------------------------------------------------------------------
 
 
+def answer_parameters(parameters: dict, run: FrameRun, stream_id: str) -> dict:
+    """The parameters of an inference answer (REST and gRPC alike): the sequence and the memory."""
+    return {
+        "sequence_id": parameters.get("sequence_id", 0),
+        "reset": run.reset_reason is not None,
+        "reset_reason": run.reset_reason or "",
+        "frame_index": run.frame_index,
+        "memory_frames": run.memory_frames,
+        "stream_id": stream_id,
+    }
+
+
 def _answer(header: InferRequest, name: str, run: FrameRun, stream_id: str) -> Response:
     parameters = header.parameters
     names = [o.name for o in header.outputs] if header.outputs else list(run.outputs)
@@ -339,14 +351,7 @@ def _answer(header: InferRequest, name: str, run: FrameRun, stream_id: str) -> R
         "model_name": name,
         "model_version": MODEL_VERSION,
         "outputs": outputs,
-        "parameters": {
-            "sequence_id": parameters.get("sequence_id", 0),
-            "reset": run.reset_reason is not None,
-            "reset_reason": run.reset_reason or "",
-            "frame_index": run.frame_index,
-            "memory_frames": run.memory_frames,
-            "stream_id": stream_id,
-        },
+        "parameters": answer_parameters(parameters, run, stream_id),
     }
     if header.id is not None:
         body["id"] = header.id

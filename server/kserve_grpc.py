@@ -29,6 +29,7 @@ from drivemamba.server.kserve import (
     DATATYPES,
     MODEL_VERSION,
     NAMES_OF,
+    answer_parameters,
     check_model,
     check_outputs,
     model_inputs,
@@ -182,15 +183,7 @@ class InferenceService(service_pb2_grpc.GRPCInferenceServiceServicer):
             array = np.ascontiguousarray(run.outputs[name][None])
             response.outputs.add(name=name, datatype=NAMES_OF[array.dtype], shape=list(array.shape))
             response.raw_output_contents.append(array.tobytes())
-        answer = {
-            "sequence_id": parameters.get("sequence_id", 0),
-            "reset": run.reset_reason is not None,
-            "reset_reason": run.reset_reason or "",
-            "frame_index": run.frame_index,
-            "memory_frames": run.memory_frames,
-            "stream_id": stream_id,
-        }
-        for key, value in answer.items():
+        for key, value in answer_parameters(parameters, run, stream_id).items():
             response.parameters[key].CopyFrom(_parameter(value))
         return response
 
