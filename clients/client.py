@@ -91,13 +91,28 @@ def _raise_for_error(response: httpx.Response) -> None:
     raise ServerError(response.status_code, code, message)
 
 
-def _retry_delay(response: httpx.Response | None, attempt: int) -> float:
+def _retry_delay(response: httpx.Response | None, attempt: int, retries: int) -> float | None:
+    """Seconds to wait before sending again, or None to stop: only a request that never reached
+    the server (``response`` None) or a 503/429 answer is retried, ``retries`` times at most."""
+    if response is not None and response.status_code not in RETRY_STATUSES:
+        return None
+    if attempt >= retries:
+        return None
     if response is not None and (after := response.headers.get("retry-after")):
         try:
             return min(float(after), 10.0)
         except ValueError:
             pass
     return min(0.2 * 2**attempt, 5.0)
+
+
+def _checked(response: httpx.Response) -> httpx.Response:
+    _raise_for_error(response)
+    return response
+
+
+def _auth(token: str | None) -> dict[str, str]:
+    return {"authorization": f"Bearer {token}"} if token else {}
 
 
 def _frame_params(score_threshold: float | None, top_k: int | None) -> dict:
@@ -113,8 +128,7 @@ class DriveMambaClient:
     """A synchronous client of one server."""
 
     def __init__(self, base_url: str, token: str | None = None, timeout: float = 60.0, retries: int = 3) -> None:
-        headers = {"authorization": f"Bearer {token}"} if token else {}
-        self.http = httpx.Client(base_url=base_url, headers=headers, timeout=timeout)
+        self.http = httpx.Client(base_url=base_url, headers=_auth(token), timeout=timeout)
         self.retries = retries
 
     def __enter__(self) -> DriveMambaClient:
@@ -127,20 +141,18 @@ class DriveMambaClient:
         self.http.close()
 
     def _request(self, method: str, url: str, **kwargs) -> httpx.Response:
-        for attempt in range(self.retries + 1):
+        attempt = 0
+        while True:
             try:
                 response = self.http.request(method, url, **kwargs)
             except httpx.ConnectError:  # never reached the server: safe to send again
-                if attempt == self.retries:
+                if attempt >= self.retries:
                     raise
-                time.sleep(_retry_delay(None, attempt))
-                continue
-            if response.status_code in RETRY_STATUSES and attempt < self.retries:
-                time.sleep(_retry_delay(response, attempt))
-                continue
-            _raise_for_error(response)
-            return response
-        raise AssertionError("unreachable")
+                response = None
+            if (delay := _retry_delay(response, attempt, self.retries)) is None:
+                return _checked(response)
+            time.sleep(delay)
+            attempt += 1
 
     def ready(self) -> bool:
         try:
@@ -214,8 +226,7 @@ class AsyncDriveMambaClient:
     """The asynchronous client: the same calls as ``DriveMambaClient``, awaited."""
 
     def __init__(self, base_url: str, token: str | None = None, timeout: float = 60.0, retries: int = 3) -> None:
-        headers = {"authorization": f"Bearer {token}"} if token else {}
-        self.http = httpx.AsyncClient(base_url=base_url, headers=headers, timeout=timeout)
+        self.http = httpx.AsyncClient(base_url=base_url, headers=_auth(token), timeout=timeout)
         self.retries = retries
 
     async def __aenter__(self) -> AsyncDriveMambaClient:
@@ -225,20 +236,18 @@ class AsyncDriveMambaClient:
         await self.http.aclose()
 
     async def _request(self, method: str, url: str, **kwargs) -> httpx.Response:
-        for attempt in range(self.retries + 1):
+        attempt = 0
+        while True:
             try:
                 response = await self.http.request(method, url, **kwargs)
-            except httpx.ConnectError:
-                if attempt == self.retries:
+            except httpx.ConnectError:  # never reached the server: safe to send again
+                if attempt >= self.retries:
                     raise
-                await asyncio.sleep(_retry_delay(None, attempt))
-                continue
-            if response.status_code in RETRY_STATUSES and attempt < self.retries:
-                await asyncio.sleep(_retry_delay(response, attempt))
-                continue
-            _raise_for_error(response)
-            return response
-        raise AssertionError("unreachable")
+                response = None
+            if (delay := _retry_delay(response, attempt, self.retries)) is None:
+                return _checked(response)
+            await asyncio.sleep(delay)
+            attempt += 1
 
     async def register(self, stream_id: str, cameras: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> dict:
         return (await self._request("PUT", f"/v1/streams/{stream_id}", json=rig_body(cameras))).json()
