@@ -57,6 +57,19 @@ class Options:
     top_k: int
 
 
+def check_camera_set(cameras, given, requirement: str, unknown_label: str) -> None:
+    """422 unless ``given`` names exactly the model's ``cameras``."""
+    missing = [c for c in cameras if c not in given]
+    unknown = [name for name in given if name not in cameras]
+    if missing or unknown:
+        raise errors.invalid(
+            f"{requirement} {list(cameras)}"
+            + (f"; missing {missing}" if missing else "")
+            + (f"; {unknown_label} {unknown}" if unknown else ""),
+            code="camera_set",
+        )
+
+
 class DataPlane:
     def __init__(self, settings: ServerSettings, runtime: Runtime | None = None) -> None:
         """``runtime``: serve this one instead of the settings' model source (tests)."""
@@ -146,15 +159,7 @@ class DataPlane:
         """Register a stream's rig, or reset the stream; returns its info and whether it is new."""
         runtime, table, _ = self.require_ready()
         cameras = runtime.config.cameras
-        missing = [c for c in cameras if c not in rig.cameras]
-        unknown = [c for c in rig.cameras if c not in cameras]
-        if missing or unknown:
-            raise errors.invalid(
-                f"the rig must calibrate exactly the cameras {list(cameras)}"
-                + (f"; missing {missing}" if missing else "")
-                + (f"; unknown {unknown}" if unknown else ""),
-                code="camera_set",
-            )
+        check_camera_set(cameras, rig.cameras, "the rig must calibrate exactly the cameras", "unknown")
         intrinsics = np.array([rig.cameras[c].intrinsics for c in cameras], dtype=np.float32)
         cam_to_ego = np.array([rig.cameras[c].cam_to_ego for c in cameras], dtype=np.float32)
         stream, created = await table.put(stream_id, intrinsics, cam_to_ego)
@@ -202,15 +207,7 @@ class DataPlane:
         runtime, table, _ = self.require_ready()
         table.check_order(table.get(stream_id), meta.timestamp)  # 404 and 409 before any decoding (checked again later)
         cfg = runtime.config
-        missing = [c for c in cfg.cameras if c not in parts]
-        unknown = [name for name in parts if name not in cfg.cameras]
-        if missing or unknown:
-            raise errors.invalid(
-                f"a frame needs one image part per camera {list(cfg.cameras)}"
-                + (f"; missing {missing}" if missing else "")
-                + (f"; unknown parts {unknown}" if unknown else ""),
-                code="camera_set",
-            )
+        check_camera_set(cfg.cameras, parts, "a frame needs one image part per camera", "unknown parts")
         t0 = time.perf_counter()
         self.incoming += 1
         try:
