@@ -43,6 +43,11 @@ BACKENDS = ("reference", "chunked", "native", "cuda")
 CHUNK_SIZE = 32
 
 
+def _exporting() -> bool:
+    """Whether the code runs under a tracer or the ONNX exporter (no native calls, one graph)."""
+    return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+
+
 def _prepare_delta(delta: Tensor, delta_bias: Tensor | None, delta_softplus: bool) -> Tensor:
     if delta_bias is not None:
         delta = delta + delta_bias[None, :, None]
@@ -170,8 +175,7 @@ def selective_scan_chunked(
     dt = _prepare_delta(delta, None if delta_bias is None else delta_bias.float(), delta_softplus)
     batch, d, length = u.shape
     per_channel = batch * length * A.shape[1]
-    exporting = torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
-    if exporting or d * per_channel <= _BLOCK_ELEMENTS:
+    if _exporting() or d * per_channel <= _BLOCK_ELEMENTS:
         y = _chunked_core(u, dt, A, B, C, chunk_size)
     else:  # eager: a few channels at a time, so the [.., L, N] temporaries stay in cache
         step = max(1, _BLOCK_ELEMENTS // per_channel)
@@ -233,7 +237,7 @@ def _auto_backend(u: Tensor) -> str:
 
     if u.is_cuda and _cuda_scan() is not None:
         return "cuda"
-    if u.device.type == "cpu" and not torch.jit.is_tracing() and not torch.onnx.is_in_onnx_export():
+    if u.device.type == "cpu" and not _exporting():
         if ssm_native.is_available(warn=True):
             return "native"
     return "chunked"
