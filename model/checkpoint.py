@@ -2,6 +2,11 @@
 
 ``save_checkpoint(model, folder)`` and ``load_checkpoint(folder)`` are the one format that
 training writes and that export, evaluation and serving read.
+
+The embedded default model is such a folder inside the package (``model/default_model/``, the
+nano variant trained on the synthetic world; its weights stored as float16 to keep the package
+small, and cast back to float32 on load). ``default_checkpoint()`` gives its path; every command
+whose checkpoint is optional uses it.
 """
 
 from __future__ import annotations
@@ -16,6 +21,16 @@ from drivemamba.model.drivemamba import DriveMamba
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
+DEFAULT_CHECKPOINT = Path(__file__).parent / "default_model"
+
+
+def default_checkpoint() -> Path:
+    """The embedded default model's folder; FileNotFoundError if this build has none."""
+    if not (DEFAULT_CHECKPOINT / WEIGHTS).is_file() or not (DEFAULT_CHECKPOINT / CONFIG).is_file():
+        raise FileNotFoundError(
+            f"this build has no embedded default model ({DEFAULT_CHECKPOINT}): pass a checkpoint or a variant"
+        )
+    return DEFAULT_CHECKPOINT
 
 
 def save_checkpoint(model: DriveMamba, folder: str | Path, extra: dict | None = None) -> Path:
