@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "drivemamba.eval.commands",
     "drivemamba.export.commands",
     "drivemamba.server.commands",
+    "drivemamba.clients.commands",
     "drivemamba.bench.commands",
 )
 

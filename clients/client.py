@@ -249,6 +249,12 @@ class AsyncDriveMambaClient:
             await asyncio.sleep(delay)
             attempt += 1
 
+    async def model(self) -> dict:
+        return (await self._request("GET", "/v1/model")).json()
+
+    async def delete(self, stream_id: str) -> None:
+        await self._request("DELETE", f"/v1/streams/{stream_id}")
+
     async def register(self, stream_id: str, cameras: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> dict:
         return (await self._request("PUT", f"/v1/streams/{stream_id}", json=rig_body(cameras))).json()
 
