@@ -19,10 +19,9 @@ $(VENV)/.installed: pyproject.toml Makefile
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	touch $@
 
-# The server. Its default model is the embedded one; until the trained default model is built
-# (see README, "Status"), it serves the nano variant with random weights: SERVE_ARGS overrides
-# (for example SERVE_ARGS="--onnx model.onnx" or SERVE_ARGS="--checkpoint RUN").
-SERVE_ARGS ?= --variant nano
+# The server on the embedded default model (nano, trained on the synthetic world). SERVE_ARGS
+# adds flags, for example SERVE_ARGS="--checkpoint RUN", "--onnx model.onnx" or "--runtime onnx".
+SERVE_ARGS ?=
 serve: install
 	$(BIN)/drivemamba serve $(SERVE_ARGS)
 

@@ -5,40 +5,22 @@ frames through every runtime, one runtime after the other in one process; the ta
 the median milliseconds per frame after a warm-up, and each runtime's speed-up over torch
 eager. onnxruntime runs two exports: the plain-operations scan (stock onnxruntime) and the fused scan
 node (``export.fused_scan``). The ONNX files are exported once per variant, seed and scan and cached under
-``~/.cache/drivemamba/onnx`` (``$DRIVEMAMBA_CACHE_DIR``), since export takes minutes.
+``~/.cache/drivemamba/onnx`` (``$DRIVEMAMBA_CACHE_DIR``; ``export.onnx_export.cached_export``), since export
+takes minutes.
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
 import statistics
 import time
 from collections.abc import Sequence
-from pathlib import Path
 
 import torch
 
+from drivemamba.export.onnx_export import cached_export
 from drivemamba.export.runtime import OnnxRuntime, Runtime, TorchRuntime
 from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba, example_frame
-
-
-def cached_export(model: DriveMamba, variant: str, seed: int, scan: str = "plain") -> Path:
-    """The model's ONNX file, exported on first use and kept in the cache."""
-    from drivemamba import __version__
-    from drivemamba.export.onnx_export import export_onnx
-
-    root = Path(os.environ.get("DRIVEMAMBA_CACHE_DIR") or Path.home() / ".cache" / "drivemamba") / "onnx"
-    package = Path(__file__).parents[1]
-    source = "".join(p.read_text() for p in sorted([*package.glob("model/*.py"), *package.glob("export/*.py")]))
-    key = hashlib.sha256((model.cfg.to_json() + __version__ + source).encode()).hexdigest()[:12]
-    path = root / f"{variant}-seed{seed}-{scan}-{key}.onnx"
-    if not path.exists():
-        partial = path.with_suffix(".partial.onnx")
-        export_onnx(model, partial, model_name=f"{variant}-random-{seed}", scan=scan)
-        partial.rename(path)
-    return path
 
 
 def time_runtime(runtime: Runtime, frames: int, warmup: int) -> float:
@@ -67,8 +49,9 @@ def run(variants: Sequence[str], frames: int, warmup: int, compile: bool, seed: 
         runtimes: dict[str, Runtime] = {"torch eager": TorchRuntime(model)}
         if compile:
             runtimes["torch.compile"] = TorchRuntime(model, compile=True)
-        runtimes["onnxruntime (plain scan)"] = OnnxRuntime(cached_export(model, variant, seed, "plain"), threads)
-        runtimes["onnxruntime (fused scan)"] = OnnxRuntime(cached_export(model, variant, seed, "fused"), threads)
+        for scan in ("plain", "fused"):
+            onnx_file = cached_export(model, f"{variant}-random-{seed}", scan)
+            runtimes[f"onnxruntime ({scan} scan)"] = OnnxRuntime(onnx_file, threads)
         seconds = {name: time_runtime(rt, frames, warmup) for name, rt in runtimes.items()}
         rows.append((variant, seconds))
     table = Table(title=f"runtimes, batch 1, {threads} threads: median ms per frame (x torch eager)")

@@ -9,7 +9,7 @@ def _export(args: argparse.Namespace) -> int:
     import torch
 
     from drivemamba.export.onnx_export import export_onnx
-    from drivemamba.model.checkpoint import load_checkpoint
+    from drivemamba.model.checkpoint import default_checkpoint, load_checkpoint
     from drivemamba.model.config import DriveMambaConfig
     from drivemamba.model.drivemamba import DriveMamba
 
@@ -19,7 +19,7 @@ def _export(args: argparse.Namespace) -> int:
         torch.manual_seed(args.seed)
         model, name = DriveMamba(DriveMambaConfig.variant(args.variant)).eval(), f"{args.variant}-random-{args.seed}"
     else:
-        raise SystemExit("give --checkpoint RUN (a trained model) or --variant NAME (random weights, for testing)")
+        model, name = load_checkpoint(default_checkpoint()), "drivemamba-nano"
     path = export_onnx(model, args.out, batch_size=args.batch_size, model_name=args.name or name, scan=args.scan)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     return 0
@@ -28,7 +28,10 @@ def _export(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("export", help="export the per-frame step to ONNX")
     source = parser.add_mutually_exclusive_group()
-    source.add_argument("--checkpoint", help="a run folder (model.safetensors + config.json)")
+    source.add_argument(
+        "--checkpoint",
+        help="a run folder (model.safetensors + config.json; default: the embedded model)",
+    )
     source.add_argument("--variant", help="a variant with random weights (for tests and benchmarks)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random weights of --variant")
     parser.add_argument("--out", required=True, help="the .onnx file to write")

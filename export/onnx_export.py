@@ -17,7 +17,9 @@ The model's config, class names, version and contract go into the file's metadat
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import time
 from pathlib import Path
 
@@ -142,3 +144,32 @@ def read_metadata(path: str | Path) -> dict[str, str]:
 
     proto = onnx.load(str(path), load_external_data=False)
     return {p.key: p.value for p in proto.metadata_props}
+
+
+def cache_dir() -> Path:
+    """Where exported files are kept: ``$DRIVEMAMBA_CACHE_DIR/onnx`` or ``~/.cache/drivemamba/onnx``."""
+    return Path(os.environ.get("DRIVEMAMBA_CACHE_DIR") or Path.home() / ".cache" / "drivemamba") / "onnx"
+
+
+def cached_export(model: DriveMamba, model_name: str, scan: str = "plain") -> Path:
+    """``model``'s ONNX file, exported on first use and kept in the cache (export takes minutes).
+
+    The key covers what decides the file: the weights, the config, the scan form, the package
+    version and the source of the model and export code; the file is written under a temporary
+    name and renamed, so an interrupted export is never picked up.
+    """
+    digest = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().float().contiguous().cpu().numpy().tobytes())
+    package = Path(__file__).parents[1]
+    for source in sorted([*package.glob("model/*.py"), *package.glob("export/*.py")]):
+        digest.update(source.read_bytes())
+    digest.update((model.cfg.to_json() + __version__ + scan).encode())
+    safe_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in model_name)
+    path = cache_dir() / f"{safe_name}-{scan}-{digest.hexdigest()[:12]}.onnx"
+    if not path.exists():
+        partial = path.with_name(f"{path.stem}.{os.getpid()}.partial.onnx")
+        export_onnx(model, partial, model_name=model_name, scan=scan)
+        partial.rename(path)
+    return path

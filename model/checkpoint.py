@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import torch
 from safetensors.torch import load_file, save_file
 
 from drivemamba.model.config import DriveMambaConfig
@@ -33,18 +34,27 @@ def default_checkpoint() -> Path:
     return DEFAULT_CHECKPOINT
 
 
-def save_checkpoint(model: DriveMamba, folder: str | Path, extra: dict | None = None) -> Path:
-    """Write the model's weights and config into ``folder`` (created if needed)."""
+def save_checkpoint(
+    model: DriveMamba, folder: str | Path, extra: dict | None = None, dtype: torch.dtype | None = None
+) -> Path:
+    """Write the model's weights and config into ``folder`` (created if needed); ``dtype``
+    (e.g. float16) stores the floating-point tensors in that type (``load_checkpoint`` casts
+    them back to the model's)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     tensors = {name: t.detach().contiguous().cpu() for name, t in model.state_dict().items()}
+    if dtype is not None:
+        tensors = {name: t.to(dtype) if t.is_floating_point() else t for name, t in tensors.items()}
     save_file(tensors, folder / WEIGHTS, metadata={"format": "pt", **{k: str(v) for k, v in (extra or {}).items()}})
     (folder / CONFIG).write_text(model.cfg.to_json())
     return folder
 
 
 def load_config(folder: str | Path) -> DriveMambaConfig:
-    return DriveMambaConfig.from_dict(json.loads((Path(folder) / CONFIG).read_text()))
+    """The folder's model config: ``config.json`` is the config itself, or (a training run's)
+    ``{"model": config, "train": options}``."""
+    saved = json.loads((Path(folder) / CONFIG).read_text())
+    return DriveMambaConfig.from_dict(saved["model"] if "model" in saved and "train" in saved else saved)
 
 
 def load_checkpoint(folder: str | Path, **overrides) -> DriveMamba:
@@ -61,3 +71,9 @@ def load_checkpoint(folder: str | Path, **overrides) -> DriveMamba:
     if missing or unexpected:
         raise ValueError(f"checkpoint {folder} does not fit its config: missing {missing}, unexpected {unexpected}")
     return model.eval()
+
+
+def embed_default_model(run: str | Path) -> Path:
+    """Copy a trained run's weights (as float16) and config into the package as the default model."""
+    model = load_checkpoint(run)
+    return save_checkpoint(model, DEFAULT_CHECKPOINT, extra={"source_run": Path(run).name}, dtype=torch.float16)

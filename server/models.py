@@ -6,9 +6,11 @@ checkpoint, a random-weight variant or the embedded default) into a
 tests build their in-process reference with the same function, so both sides hold the same
 weights.
 
-The embedded default: ``EMBEDDED_MODEL`` names the ONNX file that the package will ship
-(``server/assets/``, filled by the training issue). Until it exists, starting the server
-without a model source fails with a message that says what to pass instead.
+The embedded default (no source given) is the package's trained nano checkpoint
+(``model.checkpoint.default_checkpoint()``). Checkpoints and variants run on PyTorch by default:
+on this project's CPUs eager PyTorch with the native scan is faster than onnxruntime for nano
+(``drivemamba bench runtimes``). ``runtime="onnx"`` exports them once into the cache
+(``export.onnx_export.cached_export``, the fused-scan graph) and serves that file.
 """
 
 from __future__ import annotations
@@ -18,25 +20,27 @@ from pathlib import Path
 from drivemamba.export.runtime import Runtime
 from drivemamba.server.settings import ServerSettings
 
-EMBEDDED_MODEL = Path(__file__).parent / "assets" / "drivemamba-nano.onnx"
+DEFAULT_MODEL_NAME = "drivemamba-nano"
 
 
 def describe_source(settings: ServerSettings) -> str:
     if settings.onnx:
         return f"onnx file {settings.onnx}"
+    runtime = settings.runtime or "torch"
     if settings.checkpoint:
-        return f"checkpoint {settings.checkpoint}"
+        return f"checkpoint {settings.checkpoint} on {runtime}"
     if settings.variant:
-        return f"variant {settings.variant} with random weights (seed {settings.seed})"
-    return f"the embedded model {EMBEDDED_MODEL.name}"
+        return f"variant {settings.variant} with random weights (seed {settings.seed}) on {runtime}"
+    return f"the embedded default model {DEFAULT_MODEL_NAME} on {runtime}"
 
 
 def load_runtime(settings: ServerSettings) -> Runtime:
     """The runtime for the settings' model source (slow: loads weights; does not warm up)."""
     import torch
 
+    from drivemamba.export.onnx_export import cached_export
     from drivemamba.export.runtime import OnnxRuntime, TorchRuntime
-    from drivemamba.model.checkpoint import load_checkpoint
+    from drivemamba.model.checkpoint import default_checkpoint, load_checkpoint
     from drivemamba.model.config import DriveMambaConfig
     from drivemamba.model.drivemamba import DriveMamba
 
@@ -44,15 +48,14 @@ def load_runtime(settings: ServerSettings) -> Runtime:
         torch.set_num_threads(settings.threads)
     if settings.onnx:
         return OnnxRuntime(settings.onnx, threads=settings.threads)
-    if settings.checkpoint:
-        return TorchRuntime(load_checkpoint(settings.checkpoint), name=Path(settings.checkpoint).name)
     if settings.variant:
         torch.manual_seed(settings.seed)
         model = DriveMamba(DriveMambaConfig.variant(settings.variant)).eval()
-        return TorchRuntime(model, name=f"{settings.variant}-random-{settings.seed}")
-    if not EMBEDDED_MODEL.is_file():
-        raise FileNotFoundError(
-            f"the embedded default model ({EMBEDDED_MODEL}) is not built yet: "
-            "serve --onnx FILE, --checkpoint RUN or --variant NAME instead"
-        )
-    return OnnxRuntime(EMBEDDED_MODEL, threads=settings.threads)
+        name = f"{settings.variant}-random-{settings.seed}"
+    elif settings.checkpoint:
+        model, name = load_checkpoint(settings.checkpoint), Path(settings.checkpoint).name
+    else:
+        model, name = load_checkpoint(default_checkpoint()), DEFAULT_MODEL_NAME
+    if settings.runtime == "onnx":
+        return OnnxRuntime(cached_export(model, name, scan="fused"), threads=settings.threads)
+    return TorchRuntime(model, name=name)

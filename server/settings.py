@@ -5,9 +5,9 @@ the fields, so the two never drift apart): ``DRIVEMAMBA_MAX_STREAMS=64`` and
 ``--max-streams 64`` set the same thing, and a flag wins over the variable.
 
 Model source, at most one of: ``onnx`` (an exported file, on onnxruntime), ``checkpoint`` (a
-run folder, on PyTorch; ``drivemamba export`` makes the ONNX file), ``variant`` (random weights
-from ``seed``, on PyTorch, for tests and benchmarks); none of them: the embedded default model
-(``server/models.py``).
+run folder), ``variant`` (random weights from ``seed``, for tests and benchmarks); none of them:
+the embedded default model (``server/models.py``). All but ``onnx`` run on PyTorch unless
+``runtime`` is ``onnx``.
 """
 
 from __future__ import annotations
@@ -36,7 +36,9 @@ class ServerSettings(BaseSettings):
     variant: str | None = Field(None, description="a model variant with random weights (tests, benchmarks)")
     seed: int = Field(0, description="seed of the random weights of --variant")
     runtime: Literal["onnx", "torch"] | None = Field(
-        None, description="onnx or torch (default: onnx for --onnx, torch for --checkpoint and --variant)"
+        None,
+        description="onnx or torch (default: onnx for --onnx, else torch; onnx with a checkpoint, a variant or "
+        "the default model exports it once into the cache)",
     )
     threads: int | None = Field(None, ge=1, description="intra-op threads of the runtime (default: all cores)")
     warmup_frames: int = Field(2, ge=0, description="example frames run before /readyz says ready")
@@ -64,8 +66,6 @@ class ServerSettings(BaseSettings):
             raise ValueError(f"give one model source, not {' and '.join(given)}")
         if self.onnx and self.runtime == "torch":
             raise ValueError("an .onnx file runs on the onnx runtime only")
-        if (self.checkpoint or self.variant) and self.runtime == "onnx":
-            raise ValueError("--checkpoint and --variant run on torch; export to ONNX first (drivemamba export)")
         return self
 
     @property

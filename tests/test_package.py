@@ -41,6 +41,10 @@ def test_wheel_has_one_top_level_package_and_no_tests(wheel):
     assert {t for t in top if not t.endswith(".dist-info")} == {"drivemamba"}
     assert all(f"drivemamba/{p}/__init__.py" in names for p in SUBPACKAGES)
     assert "drivemamba/model/csrc/selective_scan.c" in names  # the native kernel builds on first use
+    # the embedded default model
+    assert {"drivemamba/model/default_model/model.safetensors", "drivemamba/model/default_model/config.json"} <= set(
+        names
+    )
     assert not any(n.startswith("drivemamba/tests") for n in names)
 
 

@@ -218,13 +218,9 @@ def resolve_config(name_or_path: str) -> DriveMambaConfig:
 
 def load_model(run: str | os.PathLike, device: str = "cpu") -> DriveMamba:
     """The model of a run folder (its config.json and model.safetensors), in eval mode."""
-    from safetensors.torch import load_file
+    from drivemamba.model.checkpoint import load_checkpoint
 
-    run = Path(run)
-    cfg = resolve_config(str(run / CONFIG_FILE))
-    model = DriveMamba(cfg)
-    model.load_state_dict(load_file(str(run / WEIGHTS_FILE), device=device))
-    return model.to(device).eval()
+    return load_checkpoint(run).to(device)
 
 
 def _device(name: str) -> torch.device:
