@@ -111,6 +111,15 @@ def _checked(response: httpx.Response) -> httpx.Response:
     return response
 
 
+def _ssl_context(verify: bool | str):
+    """httpx's ``verify``: a path becomes an SSL context trusting that CA bundle."""
+    if isinstance(verify, str):
+        import ssl
+
+        return ssl.create_default_context(cafile=verify)
+    return verify
+
+
 def _auth(token: str | None) -> dict[str, str]:
     return {"authorization": f"Bearer {token}"} if token else {}
 
@@ -127,8 +136,16 @@ def _frame_params(score_threshold: float | None, top_k: int | None) -> dict:
 class DriveMambaClient:
     """A synchronous client of one server."""
 
-    def __init__(self, base_url: str, token: str | None = None, timeout: float = 60.0, retries: int = 3) -> None:
-        self.http = httpx.Client(base_url=base_url, headers=_auth(token), timeout=timeout)
+    def __init__(
+        self,
+        base_url: str,
+        token: str | None = None,
+        timeout: float = 60.0,
+        retries: int = 3,
+        verify: bool | str = True,
+    ) -> None:
+        """``verify``: for https, True (the system's CAs), a CA bundle's path, or False."""
+        self.http = httpx.Client(base_url=base_url, headers=_auth(token), timeout=timeout, verify=_ssl_context(verify))
         self.retries = retries
 
     def __enter__(self) -> DriveMambaClient:
@@ -225,8 +242,17 @@ class Stream:
 class AsyncDriveMambaClient:
     """The asynchronous client: the same calls as ``DriveMambaClient``, awaited."""
 
-    def __init__(self, base_url: str, token: str | None = None, timeout: float = 60.0, retries: int = 3) -> None:
-        self.http = httpx.AsyncClient(base_url=base_url, headers=_auth(token), timeout=timeout)
+    def __init__(
+        self,
+        base_url: str,
+        token: str | None = None,
+        timeout: float = 60.0,
+        retries: int = 3,
+        verify: bool | str = True,
+    ) -> None:
+        self.http = httpx.AsyncClient(
+            base_url=base_url, headers=_auth(token), timeout=timeout, verify=_ssl_context(verify)
+        )
         self.retries = retries
 
     async def __aenter__(self) -> AsyncDriveMambaClient:

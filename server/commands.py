@@ -56,6 +56,8 @@ def serve(args: argparse.Namespace) -> int:
         access_log=False,  # RequestContext writes one JSON line per request
         timeout_graceful_shutdown=settings.graceful_shutdown_s,
         lifespan="on",
+        ssl_certfile=settings.tls_certfile,
+        ssl_keyfile=settings.tls_keyfile,
     )
     server = uvicorn.Server(config)
     server.run()

@@ -213,7 +213,14 @@ async def start_grpc(plane: DataPlane, settings: ServerSettings) -> grpc.aio.Ser
     )
     service_pb2_grpc.add_GRPCInferenceServiceServicer_to_server(InferenceService(plane, settings.token), server)
     address = f"{settings.host}:{settings.grpc_port}"
-    if server.add_insecure_port(address) == 0:
+    if settings.tls:
+        from pathlib import Path
+
+        key, chain = Path(settings.tls_keyfile).read_bytes(), Path(settings.tls_certfile).read_bytes()
+        port = server.add_secure_port(address, grpc.ssl_server_credentials([(key, chain)]))
+    else:
+        port = server.add_insecure_port(address)
+    if port == 0:
         raise RuntimeError(f"cannot listen for gRPC on {address}")
     await server.start()
     return server

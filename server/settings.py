@@ -12,6 +12,7 @@ the embedded default model (``server/models.py``). All but ``onnx`` run on PyTor
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -26,6 +27,8 @@ class ServerSettings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535, description="TCP port of HTTP (REST and KServe v2)")
     grpc_port: int = Field(8001, ge=0, le=65535, description="TCP port of KServe v2 over gRPC (0: no gRPC)")
     token: str | None = Field(None, description="bearer token required on every endpoint but the health ones")
+    tls_certfile: str | None = Field(None, description="PEM certificate (chain): HTTPS and gRPC over TLS")
+    tls_keyfile: str | None = Field(None, description="PEM private key of --tls-certfile")
     max_body_mb: float = Field(32.0, gt=0, description="largest request body accepted, MiB (413 beyond)")
     log_level: str = Field("info", description="log level of the server's JSON-line logs")
     graceful_shutdown_s: float = Field(10.0, ge=0, description="seconds to finish in-flight requests on shutdown")
@@ -58,6 +61,19 @@ class ServerSettings(BaseSettings):
     # answers
     score_threshold: float = Field(0.3, ge=0, le=1, description="default score threshold of detections and map")
     top_k: int = Field(100, ge=0, description="default number of detections and map elements at most")
+
+    @model_validator(mode="after")
+    def _tls_pair(self) -> ServerSettings:
+        if bool(self.tls_certfile) != bool(self.tls_keyfile):
+            raise ValueError("TLS needs both --tls-certfile and --tls-keyfile")
+        for path in (self.tls_certfile, self.tls_keyfile):
+            if path and not Path(path).is_file():
+                raise ValueError(f"no such file: {path}")
+        return self
+
+    @property
+    def tls(self) -> bool:
+        return bool(self.tls_certfile)
 
     @model_validator(mode="after")
     def _one_model_source(self) -> ServerSettings:

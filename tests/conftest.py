@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
+import ssl
 import subprocess
 import sys
 import time
@@ -31,14 +32,17 @@ def running_server(folder: Path, flags: dict[str, str], grpc_port: int = 0) -> I
     env = {k: v for k, v in os.environ.items() if not k.startswith("DRIVEMAMBA_")}
     with open(log_path, "w") as log:
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
-    base = f"http://127.0.0.1:{port}"
+    # with TLS (--tls-certfile), readiness is checked over https trusting that certificate
+    ca = flags.get("--tls-certfile")
+    base = f"{'https' if ca else 'http'}://127.0.0.1:{port}"
+    verify = ssl.create_default_context(cafile=ca) if ca else True
     try:
         deadline = time.monotonic() + 120
         while True:
             assert process.poll() is None, f"the server exited:\n{log_path.read_text()[-3000:]}"
             assert time.monotonic() < deadline, f"the server never got ready:\n{log_path.read_text()[-3000:]}"
             try:
-                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                if httpx.get(f"{base}/readyz", timeout=2, verify=verify).status_code == 200:
                     break
             except httpx.TransportError:
                 pass
