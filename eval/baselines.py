@@ -72,15 +72,16 @@ def _obstacles(targets: dict) -> Obstacles:
     return Obstacles(centers=centers.reshape(-1, PLAN_STEPS, 2), yaws=yaws, sizes=sizes, valid=valid)
 
 
-def load_samples(dataset: DriveLogDataset) -> list[PlanningSample]:
-    """One PlanningSample per keyframe of a DriveLogDataset (its images are not used)."""
+def load_samples(dataset: DriveLogDataset, indices: Sequence[int] | None = None) -> list[PlanningSample]:
+    """One PlanningSample per keyframe of a DriveLogDataset (its images are not used), or per
+    item of ``indices`` (whole scenes, in order: the event window counts from a scene's first)."""
     from drivemamba.data.dataset import DETECTION_CLASSES
 
     events_path = dataset.dataroot / dataset.version / "events.json"
     events = json.loads(events_path.read_text()) if events_path.exists() else {}
     scene_start: dict[str, float] = {}
     samples = []
-    for index in range(len(dataset)):
+    for index in range(len(dataset)) if indices is None else indices:
         item = dataset.item_without_images(index)
         frame, targets = item["frame"], item["targets"]
         meta = item["meta"]
@@ -194,23 +195,32 @@ def score_plan(plan: np.ndarray, samples: Sequence[PlanningSample]) -> dict[str,
     return planning_l2(plan, gt, mask) | collision_rate(plan, gt, [s.obstacles for s in samples], mask)
 
 
-def baseline_table(root: str, version: str | None = None, epochs: int = 300, seed: int = 0) -> dict[str, dict]:
-    """Train on synth_train, score on synth_val: the expert (the ground truth itself),
-    constant velocity and AD-MLP; plus the constant-velocity motion baseline."""
+def score_plans(plans: dict[str, np.ndarray], samples: Sequence[PlanningSample]) -> tuple[dict, dict]:
+    """Each method's plans [N, 6, 2] scored on all samples, and on those around events (empty
+    when there are none): the two halves of the planning table."""
+    table = {name: score_plan(plan, samples) for name, plan in plans.items()}
+    event_rows = [i for i, s in enumerate(samples) if s.in_event]
+    events = {
+        name: score_plan(plan[event_rows], [samples[i] for i in event_rows]) for name, plan in plans.items()
+    } if event_rows else {}  # fmt: skip
+    return table, events
+
+
+def baseline_table(
+    root: str, version: str | None = None, epochs: int = 300, seed: int = 0, split: str = "synth_val"
+) -> dict[str, dict]:
+    """Train on synth_train, score on ``split`` (synth_val): the expert (the ground truth
+    itself), constant velocity and AD-MLP; plus the constant-velocity motion baseline."""
     from drivemamba.data.dataset import DriveLogDataset
     from drivemamba.data.nuscenes_format import VERSION
 
     train_set = DriveLogDataset(root, version=version or VERSION, split="synth_train")
-    val_set = DriveLogDataset(root, version=version or VERSION, split="synth_val", nusc=train_set.nusc)
+    val_set = DriveLogDataset(root, version=version or VERSION, split=split, nusc=train_set.nusc)
     train, val = load_samples(train_set), load_samples(val_set)
     gt = np.stack([s.future for s in val])
     predict = train_ad_mlp(train, epochs=epochs, seed=seed)
     plans = {"expert (GT)": gt, "constant velocity": constant_velocity_plan(val), "AD-MLP": predict(val)}
-    table = {name: score_plan(plan, val) for name, plan in plans.items()}
-    event_rows = [i for i, s in enumerate(val) if s.in_event]
-    events = {
-        name: score_plan(plan[event_rows], [val[i] for i in event_rows]) for name, plan in plans.items()
-    } if event_rows else {}  # fmt: skip
+    table, events = score_plans(plans, val)
     motion = motion_metrics([s.motion for s in val])
     return {
         "planning": table,
@@ -218,7 +228,7 @@ def baseline_table(root: str, version: str | None = None, epochs: int = 300, see
         "motion_constant_velocity": motion,
         "train_samples": len(train),
         "val_samples": len(val),
-        "event_samples": len(event_rows),
+        "event_samples": sum(s.in_event for s in val),
     }
 
 

@@ -22,10 +22,12 @@ absolute positions in that frame, not per-step offsets.
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import json
 import math
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -346,6 +348,20 @@ def split_sample_tokens(nusc: NuScenes, split: str) -> list[str]:
         return get_samples_of_custom_split(split_name=split, nusc=nusc)
     scenes = set(create_splits_scenes()[split])
     return [s["token"] for s in nusc.sample if nusc.get("scene", s["scene_token"])["name"] in scenes]
+
+
+@contextlib.contextmanager
+def scene_split(nusc: NuScenes, scene_names: Sequence[str], name: str = "evaluated") -> Iterator[NuScenes]:
+    """A view of ``nusc`` with one custom split more, ``name``, of ``scene_names`` (say, the
+    scenes a replay streamed). The devkit reads custom splits from
+    ``<dataroot>/<version>/splits.json``; the view shares the loaded tables and points its
+    dataroot at a temporary folder holding just that file, so the data folder stays untouched."""
+    view = copy.copy(nusc)
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / nusc.version).mkdir()
+        (Path(tmp) / nusc.version / "splits.json").write_text(json.dumps({name: list(scene_names)}))
+        view.dataroot = tmp
+        yield view
 
 
 def ground_truth_results(nusc: NuScenes, split: str) -> dict[str, list[dict]]:

@@ -1,0 +1,225 @@
+"""Offline prediction: drives streamed through a ``Runtime`` in process, exactly as the server runs them.
+
+``predict(runtime, drives)`` runs the server's own data plane (``server.dataplane.DataPlane``
+around the given runtime, batch 1, no HTTP): each scene registers as a stream (its memory
+starts empty), each frame's encoded images go through the server's decoder, its time step and
+any reset come from the server's stream table, and its answer is the server's result JSON
+(``server.postprocess``), parsed as a ``FrameResult``. So an offline evaluation scores what a
+server would have answered for the same bytes, and ``drivemamba replay`` against a server with
+the same weights gives the same metrics.
+
+Answers keep everything the metrics can rank: score threshold 0 and, per frame, up to the
+devkit's 500 boxes (``ANSWER_TOP_K``; a model with fewer queries returns all of them).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivemamba.data.drives import Drive
+from drivemamba.export.runtime import Runtime
+from drivemamba.server.schemas import FrameResult
+
+ANSWER_TOP_K = 500  # nuscenes-devkit's max_boxes_per_sample
+TIMING_STAGES = ("decode", "queue", "inference", "postprocess", "total")
+
+
+@dataclass
+class Predictions:
+    """Answers by sample token, and per-frame latencies (ms) by stage."""
+
+    results: dict[str, FrameResult] = field(default_factory=dict)
+    timing_ms: dict[str, list[float]] = field(default_factory=lambda: {stage: [] for stage in TIMING_STAGES})
+
+    def add(self, sample_token: str, result: FrameResult) -> None:
+        self.results[sample_token] = result
+        for stage in TIMING_STAGES:
+            self.timing_ms[stage].append(getattr(result.timing_ms, stage))
+
+
+def latency_summary(samples_ms: Sequence[float]) -> dict[str, float]:
+    """Mean, p50, p90, p99 and max of per-frame latencies (ms)."""
+    values = np.asarray(samples_ms, np.float64)
+    if not len(values):
+        return {"frames": 0}
+    percentiles = np.percentile(values, [50, 90, 99])
+    return {
+        "frames": len(values),
+        "mean": float(values.mean()),
+        "p50": float(percentiles[0]),
+        "p90": float(percentiles[1]),
+        "p99": float(percentiles[2]),
+        "max": float(values.max()),
+    }
+
+
+def rig_request(drive: Drive):
+    from drivemamba.server.schemas import RigRequest
+
+    cameras = {name: {"intrinsics": k.tolist(), "cam_to_ego": t.tolist()} for name, (k, t) in drive.rig.items()}
+    return RigRequest.model_validate({"cameras": cameras})
+
+
+def predict(
+    runtime: Runtime, drives: Sequence[Drive], top_k: int = ANSWER_TOP_K, progress: bool = True, warmup_frames: int = 1
+) -> Predictions:
+    """Every frame of ``drives`` through ``runtime`` in the server's data plane, scene after scene."""
+    from tqdm import tqdm
+
+    from drivemamba.server.dataplane import DataPlane, Options
+    from drivemamba.server.schemas import FrameMeta
+    from drivemamba.server.settings import ServerSettings
+
+    # One frame at a time: latency per frame is the model's, not a batch's; the stream limits
+    # (time gap, pose jump) are the server's defaults, so resets happen where a server's would.
+    settings = ServerSettings(max_batch=1, max_queue_delay_ms=0, warmup_frames=warmup_frames, max_streams=1)
+    plane = DataPlane(settings, runtime=runtime)
+    plane.load()
+    options = Options(score_threshold=0.0, top_k=top_k)
+    predictions = Predictions()
+    bar = tqdm(total=sum(len(d) for d in drives), unit="frame", desc="eval", disable=not progress)
+
+    async def run() -> None:
+        for drive in drives:
+            stream_id = f"eval-{drive.scene_name}"
+            await plane.register_stream(stream_id, rig_request(drive))
+            for frame in drive.frames():
+                meta = FrameMeta(
+                    timestamp=frame.timestamp,
+                    ego_to_global=frame.ego_to_global.tolist(),
+                    can_bus=frame.can_bus.tolist(),
+                    command=frame.command,
+                )
+                body = await plane.infer(stream_id, frame.images, meta, options, time.perf_counter())
+                predictions.add(frame.sample_token, FrameResult.model_validate(body))
+                bar.update()
+            plane.delete_stream(stream_id)
+
+    try:
+        asyncio.run(run())
+    finally:
+        bar.close()
+        plane.close()
+    return predictions
+
+
+# --- a model's evaluation: ``drivemamba eval`` --------------------------------------------------
+
+SPLIT_ALIASES = {"test": "synth_val", "val": "synth_val", "train": "synth_train"}
+
+
+def resolve_split(split: str | None) -> str | None:
+    """The folder's split for a name: ``test`` (and ``val``) mean the generator's held-out
+    ``synth_val``, ``train`` its ``synth_train``; other names pass unchanged."""
+    return SPLIT_ALIASES.get(split, split) if split is not None else None
+
+
+def evaluate_model(
+    runtime: Runtime,
+    data: str,
+    split: str = "synth_val",
+    version: str | None = None,
+    baselines: bool = True,
+    baseline_epochs: int = 300,
+    seed: int = 0,
+    progress: bool = True,
+) -> tuple[dict, Predictions]:
+    """Stream ``split`` of the folder ``data`` through ``runtime`` and score the answers, beside
+    the baselines (trained on synth_train, scored on the same split): the report and the answers."""
+    from drivemamba.data.dataset import DriveLogDataset
+    from drivemamba.data.drives import drives
+    from drivemamba.data.nuscenes_format import VERSION
+    from drivemamba.eval.baselines import baseline_table
+    from drivemamba.eval.evaluate import evaluate_results
+
+    split = resolve_split(split)
+    cfg = runtime.config
+    dataset = DriveLogDataset(
+        data, version=version or VERSION, split=split, width=cfg.image_width, height=cfg.image_height,
+        cameras=cfg.cameras,
+    )  # fmt: skip
+    predictions = predict(runtime, drives(dataset), progress=progress)
+    info = runtime.info
+    report = {
+        "model": {"name": info.name, "version": info.version, "runtime": info.runtime, "variant": cfg.name},
+        "data": str(data),
+        "split": split,
+        "metrics": evaluate_results(predictions.results, dataset),
+        "latency_ms": {stage: latency_summary(values) for stage, values in predictions.timing_ms.items()},
+    }
+    if baselines:
+        report["baselines"] = baseline_table(data, version, epochs=baseline_epochs, seed=seed, split=split)
+    return report, predictions
+
+
+PLANNING_COLUMNS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg")
+MODEL_COLUMNS = ("det_mAP", "NDS", "map_mAP", "minADE", "minFDE", "MR", "ms/frame")
+
+
+def _cells(values: dict[str, float | None], columns: Sequence[str]) -> str:
+    out = []
+    for column in columns:
+        value = values.get(column)
+        if value is None:
+            out.append(f"{'-':>9}")
+        elif column.startswith("col") or column == "MR":
+            out.append(f"{100 * value:8.2f}%")
+        elif column == "ms/frame":
+            out.append(f"{value:9.1f}")
+        else:  # a diverged baseline's metres stay in their column
+            out.append(f"{value:9.3f}" if abs(value) < 1e4 else f"{value:9.2e}")
+    return "".join(out)
+
+
+def format_report(report: dict) -> str:
+    """One table: planning on all samples (with the model's detection, map, motion and latency
+    per frame) and around events, the model's row beside the baselines'."""
+    metrics, name = report["metrics"], report["model"]["name"]
+    baselines = report.get("baselines") or {}
+    model = {
+        "det_mAP": metrics["detection"]["mAP"],
+        "NDS": metrics["detection"]["NDS"],
+        "map_mAP": metrics["map"]["mAP"],
+        "minADE": metrics["motion"]["minADE"],
+        "minFDE": metrics["motion"]["minFDE"],
+        "MR": metrics["motion"]["MR"],
+        "ms/frame": report["latency_ms"]["total"].get("mean"),
+    }
+    width = max([20, len(name) + 2, *(len(n) + 2 for n in baselines.get("planning", {}))])
+    lines = [f"{'method':<{width}}" + "".join(f"{c:>9}" for c in PLANNING_COLUMNS + MODEL_COLUMNS)]
+    lines.append(f"-- all evaluation samples ({metrics['samples']})")
+    for method, scores in baselines.get("planning", {}).items():
+        extra = {}
+        if method == "constant velocity" and baselines.get("motion_constant_velocity"):
+            cv = baselines["motion_constant_velocity"]
+            extra = {"minADE": cv["minADE"], "minFDE": cv["minFDE"], "MR": cv["MR"]}
+        lines.append(f"{method:<{width}}" + _cells(scores | extra, PLANNING_COLUMNS + MODEL_COLUMNS))
+    lines.append(f"{name:<{width}}" + _cells(metrics["planning"] | model, PLANNING_COLUMNS + MODEL_COLUMNS))
+    if metrics["planning_events"]:
+        lines.append(f"-- samples around scripted events ({metrics['event_samples']})")
+        for method, scores in baselines.get("planning_events", {}).items():
+            lines.append(f"{method:<{width}}" + _cells(scores, PLANNING_COLUMNS))
+        lines.append(f"{name:<{width}}" + _cells(metrics["planning_events"], PLANNING_COLUMNS))
+    d = metrics["detection"]
+    lines.append(
+        f"detection: nuscenes-devkit over the classes in the ground truth ({', '.join(d['classes'])}); motion: "
+        f"detections scoring >= {metrics['motion']['score_threshold']} matched to vehicles within 1 m "
+        f"({metrics['motion']['num_matched']} matched)"
+        + ("; constant velocity's motion is on ground-truth boxes" if baselines else "")
+    )
+    total = report["latency_ms"]["total"]
+    if total.get("frames"):
+        where = report.get("latency_note", f"{report['model']['runtime']}, batch 1, in process")
+        lines.append(
+            f"latency per frame ({where}): p50 {total['p50']:.1f} ms, "
+            f"p90 {total['p90']:.1f}, max {total['max']:.1f}, inference mean "
+            f"{report['latency_ms']['inference']['mean']:.1f} over {total['frames']} frames"
+        )
+    if baselines:
+        lines.append(f"(baselines trained on {baselines['train_samples']} synth_train samples)")
+    return "\n".join(lines)

@@ -1,0 +1,126 @@
+"""The evaluation of a model's answers (``eval/evaluate.py``) and ``drivemamba eval`` of a model,
+on a small generated folder (two synth_train and two synth_val scenes at the test variant's size)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from drivemamba.data.dataset import DETECTION_CLASSES, MAP_CLASSES, DriveLogDataset
+from drivemamba.data.generate import GenerateOptions, generate
+from drivemamba.eval.evaluate import detection_submission, evaluate_results
+from drivemamba.server.schemas import FrameResult
+
+OPTIONS = GenerateOptions(seed=0, num_keyframes=4, width=160, height=64, val_every=2)
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    out = tmp_path_factory.mktemp("drive")
+    generate(out, 4, OPTIONS)
+    return out
+
+
+@pytest.fixture(scope="module")
+def val_set(folder):
+    return DriveLogDataset(folder, split="synth_val", width=160, height=64)
+
+
+def ground_truth_answers(dataset: DriveLogDataset) -> dict[str, FrameResult]:
+    """The ground truth written as the server writes its answers (every score 1)."""
+    answers = {}
+    for index, token in enumerate(dataset.samples):
+        item = dataset.item_without_images(index)
+        targets = item["targets"]
+        boxes, motion = targets["boxes"].numpy().astype(np.float64), targets["motion"].numpy().astype(np.float64)
+        detections = [
+            {
+                "query": j,
+                "label": DETECTION_CLASSES[label],
+                "score": 1.0,
+                "center": box[:3].tolist(),
+                "size": box[3:6].tolist(),
+                "yaw": math.atan2(box[6], box[7]),
+                "velocity": box[8:10].tolist(),
+                "forecast": [{"mode": 0, "probability": 1.0, "trajectory": (box[None, :2] + motion[j]).tolist()}],
+            }
+            for j, (box, label) in enumerate(zip(boxes, targets["labels"].tolist(), strict=True))
+        ]
+        elements = zip(targets["map_points"].numpy(), targets["map_labels"].tolist(), strict=True)
+        map_elements = [
+            {"query": j, "label": MAP_CLASSES[c], "score": 1.0, "points": p.tolist()}
+            for j, (p, c) in enumerate(elements)
+        ]
+        answers[token] = FrameResult.model_validate(
+            {
+                "stream_id": "ground-truth",
+                "frame_index": index,
+                "timestamp": item["meta"]["timestamp"],
+                "memory": {"frames": 0, "reset": False},
+                "detections": detections,
+                "map": map_elements,
+                "plan": {"command": "straight", "trajectory": targets["ego_future"].tolist(), "step_s": 0.5},
+                "timing_ms": {"decode": 0, "queue": 0, "inference": 0, "postprocess": 0, "total": 0},
+                "batch_size": 1,
+                "model": {"name": "ground truth", "version": "-", "runtime": "-"},
+            }
+        )
+    return answers
+
+
+def test_ground_truth_as_answers_scores_perfectly(val_set):
+    metrics = evaluate_results(ground_truth_answers(val_set), val_set)
+    assert metrics["samples"] == 8 and len(metrics["scenes"]) == 2
+    detection = metrics["detection"]
+    assert detection["mAP"] == pytest.approx(1.0) and detection["NDS"] == pytest.approx(1.0, abs=1e-4)
+    assert all(error < 1e-3 for error in detection["tp_errors"].values()), detection["tp_errors"]
+    assert metrics["map"]["mAP"] == 1.0
+    motion = metrics["motion"]
+    assert motion["num_matched"] > 0 and motion["minADE"] < 1e-3 and motion["MR"] == 0.0
+    assert metrics["planning"]["L2_avg"] == 0.0 and metrics["planning"]["col_avg"] == 0.0
+
+
+def test_the_submission_holds_global_boxes_and_a_shifted_answer_scores_less(val_set):
+    from drivemamba.eval.metrics import ground_truth_results
+
+    answers = ground_truth_answers(val_set)
+    submission = detection_submission(answers, val_set)
+    assert set(submission["meta"]) >= {"use_camera", "use_lidar"} and set(submission["results"]) == set(answers)
+    truth = ground_truth_results(val_set.nusc, "synth_val")
+    for token, boxes in truth.items():  # the devkit's kept boxes are among ours, in the global frame
+        ours = np.array([b["translation"] for b in submission["results"][token]])
+        for box in boxes:
+            assert np.linalg.norm(ours - box["translation"], axis=1).min() < 1e-3
+    for answer in answers.values():  # 3 m to the left of where they are: beyond the devkit's 2 m threshold
+        for detection in answer.detections:
+            detection.center[1] += 3.0
+    shifted = evaluate_results(answers, val_set)["detection"]
+    assert shifted["mAP"] < 0.5
+
+
+def test_answers_must_cover_whole_scenes(val_set):
+    answers = ground_truth_answers(val_set)
+    del answers[val_set.samples[1]]
+    with pytest.raises(ValueError, match="scored whole"):
+        evaluate_results(answers, val_set)
+
+
+def test_eval_command_scores_a_model_beside_the_baselines(folder, tmp_path, capsys):
+    from drivemamba.cli import main
+
+    out = tmp_path / "metrics.json"
+    argv = ["eval", "--variant", "test", "--seed", "0", "--data", str(folder), "--split", "test"]
+    assert main([*argv, "--out", str(out), "--baseline-epochs", "5", "--threads", "1", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    for row in ("expert (GT)", "constant velocity", "AD-MLP", "test-random-0", "ms/frame", "samples around"):
+        assert row in text
+    report = json.loads(out.read_text())
+    assert report["split"] == "synth_val" and report["model"]["name"] == "test-random-0"
+    metrics = report["metrics"]
+    assert metrics["samples"] == 8 and set(metrics) >= {"detection", "map", "motion", "planning", "planning_events"}
+    assert 0.0 <= metrics["detection"]["NDS"] <= 1.0 and metrics["planning"]["L2_avg"] > 0.0
+    assert report["latency_ms"]["total"]["frames"] == 8 and report["latency_ms"]["inference"]["mean"] > 0
+    assert report["baselines"]["val_samples"] == 8
