@@ -22,13 +22,19 @@ This module owns everything that happens in the world before a camera looks at i
   intersection scenes).
 - The log: per keyframe (2 Hz) the ego state (pose, CAN bus) and every object's box, plus
   the scene's road geometry (lane surfaces) and map lines (divider, boundary) in world
-  coordinates.
+  coordinates; in ``info``, the ego's pose at every simulation step and its first collision.
+- Other drivers (the closed loop, ``drive_scene``): a driver is called at each keyframe with
+  the keyframe and returns a planned trajectory (6 waypoints 0.5 s apart in the ego frame, the
+  model's plan format); until the next keyframe the ego tracks it (``track_plan``: pure pursuit
+  steering, a proportional speed controller). Everything else in the scene is seeded as in
+  the expert's run, and the scripted events react to wherever the driven ego is.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -284,7 +290,32 @@ def _vehicle_classes():
         POLITENESS = 0.3
         LANE_CHANGE_DELAY = 1.5
 
-    return TrafficVehicle, StoppedVehicle, Pedestrian, ExpertEgo
+    class PlannedEgo(ExpertEgo):
+        """An ego that a driver other than the expert drives: handed a planned trajectory at each
+        keyframe, it tracks that plan until the next one (``track_plan``)."""
+
+        plan_hw: np.ndarray | None = None  # the plan's polyline in highway-env coordinates, from the ego
+        plan_time = 0.0  # when the plan was handed over
+
+        def set_plan(self, plan_ego: np.ndarray) -> None:
+            """Take a plan: waypoints [6, 2] 0.5 s apart in the ego's frame (x forward, y left)."""
+            yaw = to_world_yaw(self.heading)
+            c, s = math.cos(yaw), math.sin(yaw)
+            plan = np.asarray(plan_ego, dtype=np.float64).reshape(-1, 2)
+            world = to_world_xy(self.position) + plan @ np.array([[c, s], [-s, c]])
+            # to_world_xy flips y: it also takes world points back to highway-env's frame.
+            self.plan_hw = np.concatenate([self.position[None], to_world_xy(world)])
+            self.plan_time = self.clock[0]
+
+        def act(self, action=None) -> None:
+            self.follow_road()  # the lane and route bookkeeping that traffic and the events read
+            steering, acceleration = track_plan(
+                self.plan_hw, self.clock[0] - self.plan_time, self.position, self.heading, self.speed, self.LENGTH
+            )
+            # No reversing: a plan that stops brakes to zero.
+            self.action = {"steering": steering, "acceleration": max(acceleration, -self.speed / SIM_DT)}
+
+    return TrafficVehicle, StoppedVehicle, Pedestrian, ExpertEgo, PlannedEgo
 
 
 def _set_size(obj, cls: str, rng: np.random.Generator) -> None:
@@ -294,6 +325,64 @@ def _set_size(obj, cls: str, rng: np.random.Generator) -> None:
     obj.dm_class = cls
     obj.LENGTH, obj.WIDTH, obj.dm_height = length, w, h
     obj.diagonal = math.hypot(length, w)
+
+
+# --- tracking a plan (the closed loop's controller) ----------------------------------------------
+
+PLAN_STEP_S = 0.5  # the plan's waypoints are 0.5 s apart (the model's plan format)
+LOOKAHEAD_S = 0.7  # pure pursuit aims this many seconds (at the current speed) along the plan ...
+MIN_LOOKAHEAD_M = 4.0  # ... and at least this many metres
+SPEED_GAIN = 2.0  # acceleration (m/s^2) per m/s of speed error
+SPEED_PREVIEW_S = 0.25  # the speed aimed at is the plan's this far ahead (the controller lags)
+ACCEL_RANGE = (-8.0, 4.0)  # m/s^2: the ego's hardest braking (traffic brakes up to 8) and acceleration
+MAX_STEERING = math.pi / 4
+STOP_PLAN_M = 0.5  # a plan shorter than this asks the ego to stand still: it brakes and does not steer
+
+
+def track_plan(
+    plan: np.ndarray, elapsed: float, position: np.ndarray, heading: float, speed: float, wheelbase: float
+) -> tuple[float, float]:
+    """Steering (rad) and acceleration (m/s^2) that track a plan ``elapsed`` seconds after it was
+    made. ``plan`` is a polyline [7, 2]: the ego's position when the plan was made, then the
+    waypoints 0.5 s apart (all in one frame, the vehicle's). Pure pursuit steers onto the arc
+    through the point ``lookahead`` metres along the plan past the vehicle's nearest point (the
+    last segment extended where the plan ends), for highway-env's bicycle model (yaw rate
+    speed * tan(steering) / wheelbase for small angles); the speed controller drives towards the
+    plan's speed (segment lengths / 0.5 s, interpolated between segment midpoints)."""
+    lengths = np.linalg.norm(np.diff(plan, axis=0), axis=1)
+    midpoints = (np.arange(len(lengths)) + 0.5) * PLAN_STEP_S
+    target_speed = float(np.interp(elapsed + SPEED_PREVIEW_S, midpoints, lengths / PLAN_STEP_S))
+    acceleration = float(np.clip(SPEED_GAIN * (target_speed - speed), *ACCEL_RANGE))
+    if lengths.sum() < STOP_PLAN_M:
+        return 0.0, acceleration
+    cumulative = np.concatenate([[0.0], np.cumsum(lengths)])
+    lookahead = max(MIN_LOOKAHEAD_M, LOOKAHEAD_S * speed)
+    aim = _point_along(plan, cumulative, _arc_position(plan, cumulative, position) + lookahead)
+    offset = aim - position
+    alpha = math.remainder(math.atan2(offset[1], offset[0]) - heading, 2 * math.pi)
+    if abs(alpha) > math.pi / 2:  # the aim is behind the vehicle: turn towards it as hard as allowed
+        return math.copysign(MAX_STEERING, alpha), acceleration
+    curvature = 2.0 * math.sin(alpha) / max(float(np.linalg.norm(offset)), 1e-3)
+    return float(np.clip(math.atan(curvature * wheelbase), -MAX_STEERING, MAX_STEERING)), acceleration
+
+
+def _arc_position(polyline: np.ndarray, cumulative: np.ndarray, point: np.ndarray) -> float:
+    """The arc length along ``polyline`` of its point nearest to ``point``."""
+    start, step = polyline[:-1], np.diff(polyline, axis=0)
+    squared = np.maximum((step**2).sum(axis=1), 1e-12)
+    t = np.clip(((point - start) * step).sum(axis=1) / squared, 0.0, 1.0)
+    distances = np.linalg.norm(start + t[:, None] * step - point, axis=1)
+    k = int(np.argmin(distances))
+    return float(cumulative[k] + t[k] * (cumulative[k + 1] - cumulative[k]))
+
+
+def _point_along(polyline: np.ndarray, cumulative: np.ndarray, s: float) -> np.ndarray:
+    """The point at arc length ``s`` along ``polyline``, past its end along its last segment."""
+    if s < cumulative[-1]:
+        return np.array([np.interp(s, cumulative, polyline[:, 0]), np.interp(s, cumulative, polyline[:, 1])])
+    last = int(np.flatnonzero(np.diff(cumulative) > 1e-6)[-1])
+    direction = (polyline[last + 1] - polyline[last]) / (cumulative[last + 1] - cumulative[last])
+    return polyline[-1] + (s - cumulative[-1]) * direction
 
 
 # --- scenes ----------------------------------------------------------------------------------
@@ -352,8 +441,21 @@ def simulate_scene(spec: SceneSpec, max_attempts: int = 6) -> SceneLog:
     return log
 
 
-def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
-    TrafficVehicle, StoppedVehicle, Pedestrian, ExpertEgo = _vehicle_classes()
+# A driver other than the expert: keyframe in, planned trajectory out ([6, 2], 0.5 s apart, ego
+# frame), or None to end the run.
+Driver = Callable[[Keyframe], "np.ndarray | None"]
+
+
+def drive_scene(spec: SceneSpec, attempt: int, driver: Driver) -> SceneLog:
+    """Simulate the scene of ``spec`` (its ``attempt``-th draw, counted from 0: ``simulate_scene``
+    logs ``attempts``) with ``driver`` in place of the expert. The run ends when the driver
+    returns None, at the ego's first collision (a crashed highway-env vehicle brakes to a stop
+    and never drives again), or after the scene's keyframes and its FUTURE_KEYFRAMES."""
+    return _simulate_once(spec, attempt, driver)
+
+
+def _simulate_once(spec: SceneSpec, attempt: int, driver: Driver | None = None) -> SceneLog:
+    TrafficVehicle, StoppedVehicle, Pedestrian, ExpertEgo, PlannedEgo = _vehicle_classes()
     from highway_env.vehicle.objects import Obstacle
 
     rng = np.random.default_rng([spec.seed, attempt, 7])
@@ -369,7 +471,7 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
     ego = None
     for v in road.vehicles:
         if v is base.vehicle:
-            ego = ExpertEgo.create_from(v)
+            ego = (ExpertEgo if driver is None else PlannedEgo).create_from(v)
             ego.target_speed = float(rng.uniform(*_EGO_SPEED[spec.scenario]))
             ego.LENGTH, ego.WIDTH, ego.dm_height = EGO_SIZE_WLH[1], EGO_SIZE_WLH[0], EGO_SIZE_WLH[2]
             ego.diagonal = math.hypot(ego.LENGTH, ego.WIDTH)
@@ -563,10 +665,17 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
     keyframes: list[Keyframe] = []
     previous_velocity = None
     previous_yaw = None
+    trace = [_pose(ego)]  # the ego's pose at every simulation step
+    collision = None  # what the ego hit first, and when
     for step in range(total_keyframes * STEPS_PER_KEYFRAME):
         clock[0] = step * SIM_DT
         if step % STEPS_PER_KEYFRAME == 0:
             keyframes.append(_snapshot(road, ego, clock[0], previous_velocity, previous_yaw))
+            if driver is not None:
+                plan = driver(keyframes[-1])
+                if plan is None:
+                    break
+                ego.set_plan(plan)
             if step % (4 * STEPS_PER_KEYFRAME) == 0:
                 _drop_far_traffic(road, ego, radius=700.0)
             if spec.scenario == "intersection" and step % (2 * STEPS_PER_KEYFRAME) == 0:
@@ -578,8 +687,14 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
         previous_yaw = ego.heading
         road.act()
         road.step(SIM_DT)
-        if any(_touching(ego, walker) for walker in walkers):
+        touched = [walker for walker in walkers if _touching(ego, walker)]
+        if touched:
             ego.crashed = True
+        trace.append(_pose(ego))
+        if ego.crashed and collision is None:
+            collision = _collision(road, ego, touched, clock[0] + SIM_DT)
+            if driver is not None:
+                break
 
     if event == "crossing_traffic":
         state["triggered"] = _saw_crossing_traffic(keyframes[: spec.num_keyframes])
@@ -597,8 +712,31 @@ def _simulate_once(spec: SceneSpec, attempt: int) -> SceneLog:
         num_logged=spec.num_keyframes,
         lane_surfaces=lane_surfaces,
         map_lines=map_lines,
-        info={"ego_crashed": bool(ego.crashed), "roadside_objects": roadside},
+        info={
+            "ego_crashed": bool(ego.crashed),
+            "roadside_objects": roadside,
+            "ego_trace": np.array(trace),  # [steps + 1, 3]: X, Y, yaw every SIM_DT from time 0
+            "ego_collision": collision,
+        },
     )
+
+
+def _pose(vehicle) -> tuple[float, float, float]:
+    x, y = to_world_xy(vehicle.position)
+    return float(x), float(y), to_world_yaw(vehicle.heading)
+
+
+def _collision(road, ego, touched_walkers: list, time: float) -> dict:
+    """What the ego hit: a pedestrian it touched, else the road object nearest to its footprint
+    (the one it crashed into), as a kind (pedestrian, vehicle, static) and a class."""
+    if touched_walkers:
+        other = touched_walkers[0]
+    else:
+        others = [o for o in list(road.vehicles) + list(road.objects) if o is not ego and hasattr(o, "dm_class")]
+        other = min(others, key=lambda o: np.linalg.norm(o.position - ego.position) - o.diagonal / 2)
+    cls = other.dm_class
+    kind = "pedestrian" if cls == "pedestrian" else "static" if cls in ("traffic_cone", "barrier") else "vehicle"
+    return {"time": round(time, 6), "kind": kind, "class": cls, "track_id": int(other.dm_id)}
 
 
 def _snapshot(road, ego, time: float, previous_velocity, previous_yaw) -> Keyframe:
