@@ -115,7 +115,7 @@ class Route:
     log: SceneLog  # the expert's run: its road geometry renders the cameras
     path: np.ndarray  # [n, 2] the expert's footprint centre every SIM_DT over the route
     cumulative: np.ndarray  # [n] arc length along the path
-    road: object  # shapely geometry: the union of the lane surfaces
+    road: object  # shapely geometry: the union of the lane surfaces, grown by ROAD_TOLERANCE_M
 
     @classmethod
     def from_expert(cls, spec: SceneSpec, log: SceneLog) -> Route:
