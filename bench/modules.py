@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 
@@ -45,9 +46,27 @@ def measure(variant: str, frames: int, warmup: int, **overrides) -> tuple[dict[s
     return {n: s * 1e3 / frames for n, s in sections.items()}, total * 1e3 / frames, params
 
 
-def run(variants: Sequence[str], frames: int, warmup: int) -> int:
-    from rich.console import Console
+def plot(results: dict[str, tuple[dict[str, float], float, int]], path: Path, title: str) -> None:
+    """One horizontal bar per variant, split into its sections (ms per frame)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(9, 2.2 + 0.8 * len(results)), layout="constrained")
+    ax = fig.subplots()
+    variants = list(results)
+    left = [0.0] * len(variants)
+    for name in ORDER:
+        widths = [results[v][0].get(name, 0.0) for v in variants]
+        ax.barh(variants, widths, left=left, label=name)
+        left = [a + b for a, b in zip(left, widths, strict=True)]
+    ax.set(xlabel="ms per frame", title=title)
+    fig.legend(loc="outside lower center", ncols=5, fontsize="small")
+    fig.savefig(path, dpi=110)
+
+
+def run(variants: Sequence[str], frames: int, warmup: int, out: Path | None = None) -> int:
     from rich.table import Table
+
+    from drivemamba.bench.report import png_path, show
 
     results = {v: measure(v, frames, warmup) for v in variants}
     table = Table(title=f"forward time per module, batch 1, eager, {torch.get_num_threads()} threads (ms / frame)")
@@ -65,5 +84,8 @@ def run(variants: Sequence[str], frames: int, warmup: int) -> int:
     table.add_row("total", *[f"{results[v][1]:.1f}" for v in variants])
     table.add_row("frames / s", *[f"{1e3 / results[v][1]:.2f}" for v in variants])
     table.add_row("parameters", *[f"{results[v][2] / 1e6:.1f}M" for v in variants])
-    Console().print(table)
+    show(table, out, "modules")
+    path = png_path(out, "modules")
+    if path is not None:
+        plot(results, path, f"forward time per module, batch 1, eager, {torch.get_num_threads()} threads")
     return 0

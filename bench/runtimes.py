@@ -6,7 +6,8 @@ the median milliseconds per frame after a warm-up, and each runtime's speed-up o
 eager. onnxruntime runs two exports: the plain-operations scan (stock onnxruntime) and the fused scan
 node (``export.fused_scan``). The ONNX files are exported once per variant, seed and scan and cached under
 ``~/.cache/drivemamba/onnx`` (``$DRIVEMAMBA_CACHE_DIR``; ``export.onnx_export.cached_export``), since export
-takes minutes.
+takes minutes; the note under the table says how long getting the files took (a cold cache: the
+exports; a warm one: about nothing), so that a suite's time can be told apart from a first export's.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import statistics
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 
@@ -37,12 +39,33 @@ def time_runtime(runtime: Runtime, frames: int, warmup: int) -> float:
     return statistics.median(times)
 
 
-def run(variants: Sequence[str], frames: int, warmup: int, compile: bool, seed: int = 0) -> int:
-    from rich.console import Console
+def plot(rows: list[tuple[str, dict[str, float]]], path: Path, title: str) -> None:
+    """Milliseconds per frame, one group of bars per variant, one bar per runtime."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    ax = fig.subplots()
+    names = list(rows[0][1])
+    width = 0.8 / len(names)
+    for k, name in enumerate(names):
+        xs = [i + (k - (len(names) - 1) / 2) * width for i in range(len(rows))]
+        ax.bar(xs, [seconds[name] * 1e3 for _, seconds in rows], width, label=name)
+    ax.set_xticks(range(len(rows)), [variant for variant, _ in rows])
+    ax.set(ylabel="ms per frame (median)", title=title)
+    ax.legend(fontsize="small")
+    fig.savefig(path, dpi=110)
+
+
+def run(
+    variants: Sequence[str], frames: int, warmup: int, compile: bool, seed: int = 0, out: Path | None = None
+) -> int:
     from rich.table import Table
+
+    from drivemamba.bench.report import png_path, show
 
     threads = torch.get_num_threads()
     rows = []
+    export_seconds = 0.0
     for variant in variants:
         torch.manual_seed(seed)
         model = DriveMamba(DriveMambaConfig.variant(variant)).eval()
@@ -50,11 +73,14 @@ def run(variants: Sequence[str], frames: int, warmup: int, compile: bool, seed: 
         if compile:
             runtimes["torch.compile"] = TorchRuntime(model, compile=True)
         for scan in ("plain", "fused"):
+            start = time.perf_counter()
             onnx_file = cached_export(model, f"{variant}-random-{seed}", scan)
+            export_seconds += time.perf_counter() - start
             runtimes[f"onnxruntime ({scan} scan)"] = OnnxRuntime(onnx_file, threads)
         seconds = {name: time_runtime(rt, frames, warmup) for name, rt in runtimes.items()}
         rows.append((variant, seconds))
-    table = Table(title=f"runtimes, batch 1, {threads} threads: median ms per frame (x torch eager)")
+    title = f"runtimes, batch 1, {threads} threads: median ms per frame (x torch eager)"
+    table = Table(title=title)
     table.add_column("variant")
     names = list(rows[0][1])
     for name in names:
@@ -62,5 +88,8 @@ def run(variants: Sequence[str], frames: int, warmup: int, compile: bool, seed: 
     for variant, seconds in rows:
         eager = seconds["torch eager"]
         table.add_row(variant, *[f"{seconds[n] * 1e3:.0f} ({eager / seconds[n]:.2f}x)" for n in names])
-    Console().print(table)
+    show(table, out, "runtimes", [f"ONNX files from the cache or exported: {export_seconds:.0f} s"])
+    path = png_path(out, "runtimes")
+    if path is not None:
+        plot(rows, path, f"runtimes, batch 1, {threads} threads")
     return 0

@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
@@ -76,9 +77,10 @@ def measure(
     return timings
 
 
-def print_table(timings: list[ScanTiming], d: int, n: int, batch: int) -> None:
-    from rich.console import Console
+def print_table(timings: list[ScanTiming], d: int, n: int, batch: int, out: Path | None = None) -> None:
     from rich.table import Table
+
+    from drivemamba.bench.report import show
 
     table = Table(title=f"selective scan, batch {batch}, d {d}, N {n}, {torch.get_num_threads()} threads")
     for column in ("L", "backend", "ms / call", "x reference", "x chunked", "G exp/s"):
@@ -96,10 +98,33 @@ def print_table(timings: list[ScanTiming], d: int, n: int, batch: int) -> None:
             f"{chunked.seconds / t.seconds:.1f}" if chunked else "-",
             f"{t.exps_per_second(batch, d, n) / 1e9:.2f}",
         )
-    Console().print(table)
+    show(table, out, "scan")
 
 
-def run(lengths: Sequence[int], d: int, n: int, batch: int, reference_prefix: int, repeats: int) -> int:
+def plot(timings: list[ScanTiming], path: Path, title: str) -> None:
+    """Milliseconds per call against L, one line per backend (log-log)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4.5), layout="constrained")
+    ax = fig.subplots()
+    for backend in dict.fromkeys(t.backend for t in timings):
+        ts = [t for t in timings if t.backend == backend]
+        label = backend + (" (extrapolated)" if any(t.measured_length < t.length for t in ts) else "")
+        ax.plot([t.length for t in ts], [t.seconds * 1e3 for t in ts], marker="o", label=label)
+    ax.set(xscale="log", yscale="log", xlabel="sequence length L", ylabel="ms per call", title=title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.savefig(path, dpi=110)
+
+
+def run(
+    lengths: Sequence[int], d: int, n: int, batch: int, reference_prefix: int, repeats: int, out: Path | None = None
+) -> int:
+    from drivemamba.bench.report import png_path
+
     timings = measure(lengths, d, n, batch, reference_prefix, repeats)
-    print_table(timings, d, n, batch)
+    print_table(timings, d, n, batch, out)
+    path = png_path(out, "scan")
+    if path is not None:
+        plot(timings, path, f"selective scan, batch {batch}, d {d}, N {n}, {torch.get_num_threads()} threads")
     return 0
