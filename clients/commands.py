@@ -41,6 +41,8 @@ def _loadtest(args: argparse.Namespace) -> int:
                 seed=args.seed,
                 options=options,
                 timeout_s=args.timeout,
+                verify=args.cacert or True,
+                min_requests=args.min_requests,
                 progress=not args.quiet,
             )
         )
@@ -70,7 +72,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--concurrency", default="1:4:1", help="frames in flight: A, A:B or A:B:STEP (default 1:4:1)")
     parser.add_argument("--duration", type=float, default=10.0, help="measured seconds per level")
     parser.add_argument("--warmup", type=float, default=2.0, help="uncounted seconds before each level's window")
+    parser.add_argument(
+        "--min-requests", type=int, default=3, help="a level's window stays open until this many answers are in"
+    )
     parser.add_argument("--token", default=os.environ.get("DRIVEMAMBA_TOKEN"), help="bearer token [DRIVEMAMBA_TOKEN]")
+    parser.add_argument("--cacert", default=None, metavar="FILE", help="CA bundle of an https:// server's certificate")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic images and poses")
     parser.add_argument("--top-k", type=int, default=None, help="top_k of each request (default: the server's)")
     parser.add_argument("--score-threshold", type=float, default=None, help="score_threshold of each request")

@@ -13,7 +13,9 @@ takes one, sends its next frame (timestamp 0.5 s after its last one) and puts it
 in-flight frames always belong to different streams and every stream's frames are sent in
 order. A level's concurrency is therefore at most the number of streams.
 
-Per level: frames per second (answers completed inside the measured window, over its length),
+Per level: frames per second (answers completed inside the measured window, over its length;
+a window is extended until it holds ``--min-requests`` answers, so that a slow server still
+gives figures),
 latency mean, std, p50, p90, p95, p99 and max (client-measured, from the call to the parsed
 answer), the server's own split from each answer's ``timing_ms`` (decode, queue, inference,
 postprocess, total), the client's share (client latency minus the server's total: HTTP, the
@@ -226,9 +228,12 @@ async def run_level(
     duration_s: float,
     warmup_s: float,
     options: dict | None = None,
+    min_requests: int = 3,
 ) -> LevelResult:
     """Keep ``concurrency`` frames of different streams in flight for ``warmup_s + duration_s``;
-    the figures count the answers that came in during the last ``duration_s``."""
+    the figures count the answers that came in during the last ``duration_s``. A window that
+    holds fewer than ``min_requests`` answers (a slow server) stays open until it has them, as
+    perf_analyzer's measurement-request-count does, and the rate is over the window's real length."""
     if concurrency > len(drivers):
         raise ValueError(f"concurrency {concurrency} needs at least as many streams (have {len(drivers)})")
     free: asyncio.Queue[StreamDriver] = asyncio.Queue()
@@ -236,18 +241,24 @@ async def run_level(
         free.put_nowait(driver)
     samples: list[Sample] = []
     begin = time.perf_counter()
-    window_start, window_end = begin + warmup_s, begin + warmup_s + duration_s
+    window_start, deadline = begin + warmup_s, begin + warmup_s + duration_s
+    window_end = deadline  # moved later while the window is short of min_requests
+
+    def window_open(now: float) -> bool:
+        return now < deadline or len(samples) < min_requests
 
     async def worker() -> None:
-        while time.perf_counter() < window_end:
+        nonlocal window_end
+        while window_open(time.perf_counter()):
             driver = await free.get()
             sample = await send_frame(client, driver, frames[driver.frames % len(frames)], options or {})
             free.put_nowait(driver)
-            if window_start <= sample.end <= window_end:
+            if sample.end >= window_start and (sample.end <= deadline or len(samples) < min_requests):
                 samples.append(sample)
+                window_end = max(window_end, sample.end)
 
     await asyncio.gather(*[worker() for _ in range(concurrency)])
-    return summarize(samples, concurrency, len(drivers), duration_s)
+    return summarize(samples, concurrency, len(drivers), window_end - window_start)
 
 
 async def run_loadtest(
@@ -260,6 +271,8 @@ async def run_loadtest(
     seed: int = 0,
     options: dict | None = None,
     timeout_s: float = 60.0,
+    verify: bool | str = True,
+    min_requests: int = 3,
     distinct_frames: int = 4,
     progress: bool = True,
 ) -> tuple[dict, list[LevelResult]]:
@@ -267,7 +280,7 @@ async def run_loadtest(
     levels' figures. A server that cannot tell its model (an error answer) raises ServerError."""
     from tqdm import tqdm
 
-    async with AsyncDriveMambaClient(url, token=token, timeout=timeout_s, retries=0) as client:
+    async with AsyncDriveMambaClient(url, token=token, timeout=timeout_s, retries=0, verify=verify) as client:
         info = await client.model()
         cameras, width, height = info["cameras"], info["image_width"], info["image_height"]
         frames = synthetic_images(cameras, width, height, distinct_frames, seed)
@@ -280,7 +293,9 @@ async def run_loadtest(
             bar = tqdm(levels, desc="loadtest", unit="level", disable=not progress)
             for concurrency in bar:
                 bar.set_postfix(concurrency=concurrency)
-                level = await run_level(client, drivers, frames, concurrency, duration_s, warmup_s, options)
+                level = await run_level(
+                    client, drivers, frames, concurrency, duration_s, warmup_s, options, min_requests
+                )
                 results.append(level)
                 bar.set_postfix(concurrency=concurrency, fps=f"{level.fps:.2f}", errors=level.error_count)
         finally:
