@@ -15,9 +15,8 @@ order. A level's concurrency is therefore at most the number of streams.
 
 Per level: frames per second (answers completed inside the measured window, over its length;
 a window is extended until it holds ``--min-requests`` answers, so that a slow server still
-gives figures),
-latency mean, std, p50, p90, p95, p99 and max (client-measured, from the call to the parsed
-answer), the server's own split from each answer's ``timing_ms`` (decode, queue, inference,
+gives figures), latency mean, std, p50, p90, p95, p99 and max (client-measured, from the call
+to the parsed answer), the server's own split from each answer's ``timing_ms`` (decode, queue, inference,
 postprocess, total), the client's share (client latency minus the server's total: HTTP, the
 event loop, parsing), the mean batch size, and the errors by status (transport errors by
 exception name). Errors are counted, never retried (the client runs with ``retries=0``).
