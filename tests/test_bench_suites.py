@@ -5,19 +5,20 @@ from __future__ import annotations
 
 import argparse
 
-import pytest
-
 from drivemamba.bench import commands
-from drivemamba.bench.decoder import measure_here
+from drivemamba.bench.decoder import Point, fresh_processes, measure
 
 
-@pytest.mark.parametrize("kind", ["mamba", "attention"])
-def test_decoder_peak_memory_grows_with_the_sensor_tokens(kind):
-    small = measure_here(kind, "test", 500, 2, repeats=1, warmup=0, threads=1)
-    large = measure_here(kind, "test", 8000, 2, repeats=1, warmup=0, threads=1)
-    assert small["peak_bytes"] > 0 and len(small["seconds"]) == 1
-    # ~16x the tokens: the forward's working set is at least several times larger
-    assert large["peak_bytes"] > 3 * small["peak_bytes"]
+def test_decoder_peak_memory_grows_with_the_sensor_tokens():
+    # through the suite's own path: each size in a fresh process (the allocator settings stay there)
+    small, large = (Point("image", 0, 0, 2, tokens, 16) for tokens in (500, 8000))
+    with fresh_processes() as pool:
+        for kind in ("mamba", "attention"):
+            a = measure(pool, small, kind, "test", repeats=1, warmup=0, threads=1)
+            b = measure(pool, large, kind, "test", repeats=1, warmup=0, threads=1)
+            assert a.peak_bytes > 0 and a.seconds > 0 and a.parameters > 0
+            # ~16x the tokens: the forward's working set is several times larger
+            assert b.peak_bytes > 3 * a.peak_bytes, kind
 
 
 def test_bench_all_runs_every_suite_and_writes_tables_plots_and_times(tmp_path, capsys):
