@@ -271,6 +271,7 @@ class RouteDriver:
         self.s = 0.0
         self.history: list[Keyframe] = []
         self.max_keyframes = math.ceil(TIMEOUT_FACTOR * route.spec.num_keyframes)
+        self.invalid_plans = 0  # plans with NaN or infinite waypoints, replaced by standing still
         policy.start(route)
 
     def __call__(self, keyframe: Keyframe) -> np.ndarray | None:
@@ -280,7 +281,10 @@ class RouteDriver:
         if done or len(self.history) >= self.max_keyframes:
             return None
         command = self.route.command(keyframe.ego.position, keyframe.ego.yaw, s)
-        plan = self.policy.plan(keyframe, command, self.history)
+        plan = np.asarray(self.policy.plan(keyframe, command, self.history), dtype=np.float64).reshape(-1, 2)
+        if not np.isfinite(plan).all():
+            self.invalid_plans += 1
+            plan = np.zeros_like(plan)
         self.history.append(keyframe)
         if self.on_keyframe:
             self.on_keyframe()
@@ -434,9 +438,10 @@ def load_runtime(
 def drive(route: Route, policy: Policy | None, on_keyframe: Callable[[], None] | None = None) -> dict:
     """One route's metrics for a policy (None: the expert, scored on its own run)."""
     if policy is None:
-        return score_run(route, route.log)
+        return score_run(route, route.log) | {"invalid_plans": 0}
     driver = RouteDriver(route, policy, on_keyframe)
-    return score_run(route, _quiet(drive_scene, route.spec, route.log.attempts - 1, driver))
+    result = score_run(route, _quiet(drive_scene, route.spec, route.log.attempts - 1, driver))
+    return result | {"invalid_plans": driver.invalid_plans}
 
 
 def evaluate(policies: Sequence[Policy | None], specs: Sequence[SceneSpec], progress: bool = True) -> dict[str, dict]:

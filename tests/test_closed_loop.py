@@ -98,6 +98,16 @@ def test_steering_off_the_road_costs_off_road_time_and_score(route):
     assert result["driving_score"] < cl.drive(route, None)["driving_score"] - 20
 
 
+def test_a_plan_that_is_not_finite_stands_the_ego_still(route):
+    class Broken(StandStill):
+        def plan(self, keyframe, command, history):
+            return np.full((6, 2), np.nan)
+
+    result = cl.drive(route, Broken())
+    assert result["invalid_plans"] > 0 and result["outcome"] == "timeout"
+    assert result["route_completion"] == pytest.approx(cl.drive(route, StandStill())["route_completion"])
+
+
 def test_driving_is_deterministic(route):
     a = cl.drive(route, cl.ConstantVelocityPolicy())
     b = cl.drive(route, cl.ConstantVelocityPolicy())
