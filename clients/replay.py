@@ -212,11 +212,14 @@ def write_outputs(run: ReplayRun, drives: list[Drive], out: str | Path, render_s
         },
         "errors": run.errors,
     }
-    write_json(out / "metrics.json", report)
+    # The named scene, else the first answered in full, else the first with any answer.
+    complete_names = {scene.scene_name for scene in complete}
     shown = next((d for d in drives if d.scene_name == render_scene), None) if render_scene else None
+    shown = shown or next((d for d in drives if d.scene_name in complete_names), None)
     shown = shown or next((d for d in drives if any(t in results for t in d.sample_tokens)), None)
     if shown is not None:
         report["rendering"] = str(render(shown, results, out / f"replay_{shown.scene_name}.png"))
+    write_json(out / "metrics.json", report)
     return report
 
 
@@ -265,9 +268,8 @@ def run_replay_command(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}: results.json, submission.json, metrics.json" + (
         f", {Path(report['rendering']).name}" if report.get("rendering") else ""))  # fmt: skip
     if run.errors:
-        print(
-            f"{len(run.errors)} errors (scenes left out of the metrics: {report['left_out_scenes']}):", file=sys.stderr
-        )
+        left_out = report["left_out_scenes"]
+        print(f"errors: {len(run.errors)} (scenes left out of the metrics: {left_out})", file=sys.stderr)
         for error in run.errors:
             print(f"  {error}", file=sys.stderr)
         return 1

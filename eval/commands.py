@@ -17,16 +17,8 @@ def load_model(args: argparse.Namespace):
     from drivemamba.server.models import load_runtime
     from drivemamba.server.settings import ServerSettings
 
-    checkpoint = args.checkpoint
-    if not (args.checkpoint or args.onnx or args.variant):
-        from drivemamba.model.checkpoint import default_checkpoint
-
-        checkpoint = str(default_checkpoint())
-    return load_runtime(
-        ServerSettings(
-            checkpoint=checkpoint, onnx=args.onnx, variant=args.variant, seed=args.seed, threads=args.threads
-        )
-    )
+    source = {"checkpoint": args.checkpoint, "onnx": args.onnx, "variant": args.variant, "runtime": args.runtime}
+    return load_runtime(ServerSettings(**source, seed=args.seed, threads=args.threads))
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -82,6 +74,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     source.add_argument("--checkpoint", default=None, help="a run folder (model.safetensors + config.json)")
     source.add_argument("--onnx", default=None, help="an exported .onnx file (onnxruntime)")
     source.add_argument("--variant", default=None, help="a variant with random weights from --seed (tests)")
+    # none of the three: the embedded default model, as serve does
     parser.add_argument("--seed", type=int, default=0, help="seed of --variant's weights and of AD-MLP's training")
     parser.add_argument("--data", default=None, help="a nuScenes-format drive-log folder")
     parser.add_argument("--version", default=None, help="the table version folder (default: the generator's)")
@@ -91,6 +84,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="the split to evaluate: synth_val, the generator's held-out split (default; 'test' is an alias of it)",
     )
     parser.add_argument("--out", default=None, help="write the report as JSON here (metrics.json)")
+    parser.add_argument(
+        "--runtime", choices=("torch", "onnx"), default=None, help="as serve's: default onnx for --onnx, else torch"
+    )
     parser.add_argument("--threads", type=int, default=None, help="intra-op threads of the runtime")
     parser.add_argument("--baseline-epochs", type=int, default=300, help="AD-MLP training epochs")
     parser.add_argument("--no-baselines", action="store_true", help="the model's row only")

@@ -110,12 +110,12 @@ def predict(
 
 # --- a model's evaluation: ``drivemamba eval`` --------------------------------------------------
 
-SPLIT_ALIASES = {"test": "synth_val", "val": "synth_val", "train": "synth_train"}
+SPLIT_ALIASES = {"test": "synth_val"}  # nuScenes' own test split has no annotations to score
 
 
 def resolve_split(split: str | None) -> str | None:
-    """The folder's split for a name: ``test`` (and ``val``) mean the generator's held-out
-    ``synth_val``, ``train`` its ``synth_train``; other names pass unchanged."""
+    """The folder's split for a name: ``test`` means the generator's held-out ``synth_val``;
+    other names (``synth_train``, nuScenes' ``val``, ``mini_val``, ...) pass unchanged."""
     return SPLIT_ALIASES.get(split, split) if split is not None else None
 
 

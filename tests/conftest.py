@@ -37,7 +37,7 @@ def running_server(folder: Path, flags: dict[str, str], grpc_port: int = 0) -> I
     base = f"{'https' if ca else 'http'}://127.0.0.1:{port}"
     verify = ssl.create_default_context(cafile=ca) if ca else True
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 300  # a niced server on a busy machine takes minutes to import and warm up
         while True:
             assert process.poll() is None, f"the server exited:\n{log_path.read_text()[-3000:]}"
             assert time.monotonic() < deadline, f"the server never got ready:\n{log_path.read_text()[-3000:]}"
@@ -69,3 +69,14 @@ def free_port_fixture() -> Callable[[], int]:
 def running_server_fixture() -> Callable:
     """``running_server(folder, flags, grpc_port=0)``: a context manager serving on free ports."""
     return running_server
+
+
+@pytest.fixture(scope="session")
+def eval_drive_folder(tmp_path_factory) -> Path:
+    """Four generated scenes (two synth_train, two synth_val) of 4 keyframes at the test variant's
+    image size: the evaluation and replay tests share it."""
+    from drivemamba.data.generate import GenerateOptions, generate
+
+    out = tmp_path_factory.mktemp("eval-drive")
+    generate(out, 4, GenerateOptions(seed=0, num_keyframes=4, width=160, height=64, val_every=2))
+    return out

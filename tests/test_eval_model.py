@@ -1,5 +1,6 @@
 """The evaluation of a model's answers (``eval/evaluate.py``) and ``drivemamba eval`` of a model,
-on a small generated folder (two synth_train and two synth_val scenes at the test variant's size)."""
+on a small generated folder (conftest's ``eval_drive_folder``: two synth_train and two synth_val
+scenes at the test variant's image size)."""
 
 from __future__ import annotations
 
@@ -10,18 +11,13 @@ import numpy as np
 import pytest
 
 from drivemamba.data.dataset import DETECTION_CLASSES, MAP_CLASSES, DriveLogDataset
-from drivemamba.data.generate import GenerateOptions, generate
 from drivemamba.eval.evaluate import detection_submission, evaluate_results
 from drivemamba.server.schemas import FrameResult
 
-OPTIONS = GenerateOptions(seed=0, num_keyframes=4, width=160, height=64, val_every=2)
-
 
 @pytest.fixture(scope="module")
-def folder(tmp_path_factory):
-    out = tmp_path_factory.mktemp("drive")
-    generate(out, 4, OPTIONS)
-    return out
+def folder(eval_drive_folder):
+    return eval_drive_folder
 
 
 @pytest.fixture(scope="module")
