@@ -15,15 +15,21 @@ devkit's 500 boxes (``ANSWER_TOP_K``; a model with fewer queries returns all of 
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from drivemamba.data.drives import Drive
 from drivemamba.export.runtime import Runtime
 from drivemamba.server.schemas import FrameResult
+
+if TYPE_CHECKING:
+    from drivemamba.server.schemas import RigRequest
 
 ANSWER_TOP_K = 500  # nuscenes-devkit's max_boxes_per_sample
 TIMING_STAGES = ("decode", "queue", "inference", "postprocess", "total")
@@ -58,7 +64,8 @@ def latency_summary(samples_ms: Sequence[float]) -> dict[str, float]:
     }
 
 
-def rig_request(drive: Drive):
+def rig_request(drive: Drive) -> RigRequest:
+    """A drive's rig as the server's registration body."""
     from drivemamba.server.schemas import RigRequest
 
     cameras = {name: {"intrinsics": k.tolist(), "cam_to_ego": t.tolist()} for name, (k, t) in drive.rig.items()}
@@ -121,7 +128,7 @@ def resolve_split(split: str | None) -> str | None:
 
 def evaluate_model(
     runtime: Runtime,
-    data: str,
+    data: str | Path,
     split: str = "synth_val",
     version: str | None = None,
     baselines: bool = True,
@@ -130,7 +137,8 @@ def evaluate_model(
     progress: bool = True,
 ) -> tuple[dict, Predictions]:
     """Stream ``split`` of the folder ``data`` through ``runtime`` and score the answers, beside
-    the baselines (trained on synth_train, scored on the same split): the report and the answers."""
+    the baselines (trained on synth_train, scored on the same split; left out where the folder
+    has no synth_train, as a nuScenes download): the report and the answers."""
     from drivemamba.data.dataset import DriveLogDataset
     from drivemamba.data.drives import drives
     from drivemamba.data.nuscenes_format import VERSION
@@ -152,9 +160,14 @@ def evaluate_model(
         "metrics": evaluate_results(predictions.results, dataset),
         "latency_ms": {stage: latency_summary(values) for stage, values in predictions.timing_ms.items()},
     }
-    if baselines:
-        report["baselines"] = baseline_table(data, version, epochs=baseline_epochs, seed=seed, split=split)
+    if baselines and "synth_train" in _custom_splits(dataset):
+        report["baselines"] = baseline_table(str(data), version, epochs=baseline_epochs, seed=seed, split=split)
     return report, predictions
+
+
+def _custom_splits(dataset) -> dict:
+    path = dataset.dataroot / dataset.version / "splits.json"
+    return json.loads(path.read_text()) if path.exists() else {}
 
 
 PLANNING_COLUMNS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg")
