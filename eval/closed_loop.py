@@ -266,8 +266,8 @@ class RouteDriver:
     keyframe, ends the run when the route is complete or left, and asks the policy for a plan
     under the route's command."""
 
-    def __init__(self, route: Route, policy: Policy, on_keyframe: Callable[[], None] | None = None) -> None:
-        self.route, self.policy, self.on_keyframe = route, policy, on_keyframe
+    def __init__(self, route: Route, policy: Policy) -> None:
+        self.route, self.policy = route, policy
         self.s = 0.0
         self.history: list[Keyframe] = []
         self.max_keyframes = math.ceil(TIMEOUT_FACTOR * route.spec.num_keyframes)
@@ -286,8 +286,6 @@ class RouteDriver:
             self.invalid_plans += 1
             plan = np.zeros_like(plan)
         self.history.append(keyframe)
-        if self.on_keyframe:
-            self.on_keyframe()
         return plan
 
 
@@ -435,11 +433,11 @@ def load_runtime(
 # --- the evaluation -------------------------------------------------------------------------------
 
 
-def drive(route: Route, policy: Policy | None, on_keyframe: Callable[[], None] | None = None) -> dict:
+def drive(route: Route, policy: Policy | None) -> dict:
     """One route's metrics for a policy (None: the expert, scored on its own run)."""
     if policy is None:
         return score_run(route, route.log) | {"invalid_plans": 0}
-    driver = RouteDriver(route, policy, on_keyframe)
+    driver = RouteDriver(route, policy)
     result = score_run(route, _quiet(drive_scene, route.spec, route.log.attempts - 1, driver))
     return result | {"invalid_plans": driver.invalid_plans}
 
