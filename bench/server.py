@@ -13,7 +13,9 @@ The table gives total frames per second, p50 latency and the mean batch size per
 with the ratios batching on/off and HTTP/in-process; the plot (``--out DIR``: ``DIR/server.png``)
 shows frames/s and p50 latency against streams. Both servers start together (their start-up is
 most of the suite's fixed cost) and one idles while the other is measured; the runtime is timed
-on its own once both are gone.
+on its own once both are gone. ``bench --threads N`` sets the intra-op threads of both sides;
+on a machine whose cores are busy with other work, pass ``--threads 1``: there, two threads
+contending with another process made nano's step 13x slower (9.7 s against 0.75 s).
 """
 
 from __future__ import annotations
