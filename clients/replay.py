@@ -185,8 +185,9 @@ def write_outputs(run: ReplayRun, drives: list[Drive], out: str | Path, render_s
             "scenes": {scene.scene_name: scene.sample_tokens for scene in run.scenes},
             "results": {token: result.model_dump(mode="json") for token, result in results.items()},
         },
+        compact=True,
     )
-    write_json(out / "submission.json", detection_submission(results, dataset))
+    write_json(out / "submission.json", detection_submission(results, dataset), compact=True)
     complete = [scene for scene in run.scenes if scene.complete]
     scored = {token: result for scene in complete for token, result in scene.results.items()}
     answers = list(results.values())

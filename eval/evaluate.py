@@ -89,10 +89,12 @@ def detection_submission(results: Mapping[str, FrameResult], dataset: DriveLogDa
     return {"meta": dict(SUBMISSION_META), "results": boxes}
 
 
-def write_json(path: str | Path, value: dict) -> Path:
+def write_json(path: str | Path, value: dict, compact: bool = False) -> Path:
+    """``value`` as JSON at ``path``: indented for a person, or ``compact`` for the large files
+    (answers, submissions: a nano answer with every query holds ~40k numbers)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(value, indent=1))
+    path.write_text(json.dumps(value, separators=(",", ":")) if compact else json.dumps(value, indent=1))
     return path
 
 
