@@ -14,12 +14,8 @@ options are stored in ``_work/options.json`` and a rerun with other options is r
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
-import logging
 import os
-import warnings
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -37,6 +33,7 @@ from drivemamba.data.world import (
     SCENARIOS,
     SceneLog,
     SceneSpec,
+    quietly,
     simulate_scene,
 )
 
@@ -145,20 +142,6 @@ def _write_map_mask(out: Path) -> None:
         cv2.imwrite(str(path), np.zeros((8, 8), np.uint8))
 
 
-def _quiet_simulate(spec: SceneSpec) -> SceneLog:
-    """highway-env logs route notices and gymnasium warns about its API: keep them out of the
-    progress bar."""
-    library_logger = logging.getLogger("highway_env")
-    level = library_logger.level
-    library_logger.setLevel(logging.ERROR)
-    try:
-        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-            warnings.simplefilter("ignore")
-            return simulate_scene(spec)
-    finally:
-        library_logger.setLevel(level)
-
-
 def build_scene(
     out: Path,
     index: int,
@@ -173,7 +156,7 @@ def build_scene(
     from drivemamba.data.render import render_keyframe, scene_lighting
 
     spec = scene_spec(options, index)
-    log = _quiet_simulate(spec)
+    log = quietly(simulate_scene, spec)
     lighting = scene_lighting(np.random.default_rng([spec.seed, 3]))
     key = (options.seed, spec.name)
     scene_token = nf.token(*key, "scene")

@@ -32,6 +32,9 @@ This module owns everything that happens in the world before a camera looks at i
 
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 import math
 import warnings
 from collections.abc import Callable
@@ -207,6 +210,20 @@ class SceneLog:
     map_lines: list[MapLine]
     attempts: int = 1
     info: dict = field(default_factory=dict)
+
+
+def quietly(function: Callable, *args):
+    """``function(*args)`` with highway-env's route notices and gymnasium's API warnings silenced,
+    so that they stay out of progress bars and tables."""
+    library_logger = logging.getLogger("highway_env")
+    level = library_logger.level
+    library_logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            return function(*args)
+    finally:
+        library_logger.setLevel(level)
 
 
 # --- vehicles with sizes, scripts and the expert ----------------------------------------------

@@ -41,12 +41,8 @@ Metrics per route (every 0.1 s simulation step counts), averaged over the routes
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
-import logging
 import math
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,6 +59,7 @@ from drivemamba.data.world import (
     SceneLog,
     SceneSpec,
     drive_scene,
+    quietly,
     simulate_scene,
 )
 
@@ -166,22 +163,9 @@ class Route:
         return shapely.intersects_xy(self.road, points[:, 0], points[:, 1])
 
 
-def _quiet(function: Callable, *args):
-    """highway-env logs route notices and gymnasium warns about its API: keep them off the table."""
-    library_logger = logging.getLogger("highway_env")
-    level = library_logger.level
-    library_logger.setLevel(logging.ERROR)
-    try:
-        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-            warnings.simplefilter("ignore")
-            return function(*args)
-    finally:
-        library_logger.setLevel(level)
-
-
 def prepare_route(spec: SceneSpec) -> Route:
     """Simulate a route's scene with the expert."""
-    return Route.from_expert(spec, _quiet(simulate_scene, spec))
+    return Route.from_expert(spec, quietly(simulate_scene, spec))
 
 
 # --- scoring ------------------------------------------------------------------------------------
@@ -438,7 +422,7 @@ def drive(route: Route, policy: Policy | None) -> dict:
     if policy is None:
         return score_run(route, route.log) | {"invalid_plans": 0}
     driver = RouteDriver(route, policy)
-    result = score_run(route, _quiet(drive_scene, route.spec, route.log.attempts - 1, driver))
+    result = score_run(route, quietly(drive_scene, route.spec, route.log.attempts - 1, driver))
     return result | {"invalid_plans": driver.invalid_plans}
 
 
