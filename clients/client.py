@@ -111,13 +111,14 @@ def _checked(response: httpx.Response) -> httpx.Response:
     return response
 
 
-def _ssl_context(verify: bool | str):
-    """httpx's ``verify``: a path becomes an SSL context trusting that CA bundle."""
+def _http_options(token: str | None, timeout: float, verify: bool | str) -> dict:
+    """The httpx client options both clients use; a ``verify`` path becomes an SSL context
+    trusting that CA bundle."""
     if isinstance(verify, str):
         import ssl
 
-        return ssl.create_default_context(cafile=verify)
-    return verify
+        verify = ssl.create_default_context(cafile=verify)
+    return {"headers": _auth(token), "timeout": timeout, "verify": verify}
 
 
 def _auth(token: str | None) -> dict[str, str]:
@@ -145,7 +146,7 @@ class DriveMambaClient:
         verify: bool | str = True,
     ) -> None:
         """``verify``: for https, True (the system's CAs), a CA bundle's path, or False."""
-        self.http = httpx.Client(base_url=base_url, headers=_auth(token), timeout=timeout, verify=_ssl_context(verify))
+        self.http = httpx.Client(base_url=base_url, **_http_options(token, timeout, verify))
         self.retries = retries
 
     def __enter__(self) -> DriveMambaClient:
@@ -250,9 +251,7 @@ class AsyncDriveMambaClient:
         retries: int = 3,
         verify: bool | str = True,
     ) -> None:
-        self.http = httpx.AsyncClient(
-            base_url=base_url, headers=_auth(token), timeout=timeout, verify=_ssl_context(verify)
-        )
+        self.http = httpx.AsyncClient(base_url=base_url, **_http_options(token, timeout, verify))
         self.retries = retries
 
     async def __aenter__(self) -> AsyncDriveMambaClient:

@@ -400,18 +400,16 @@ def load_runtime(
     variant: str | None = None,
     seed: int = 0,
     threads: int | None = None,
+    runtime: str | None = None,
 ) -> Runtime:
-    """The model to drive: an ONNX file, a checkpoint, a variant with random weights from
+    """The model to evaluate: an ONNX file, a checkpoint, a variant with random weights from
     ``seed``, or (none of them) the embedded default model; built by the server's own
     ``load_runtime`` so that the served and the evaluated weights agree."""
     from drivemamba.server.models import load_runtime as server_runtime
     from drivemamba.server.settings import ServerSettings
 
-    if not (checkpoint or onnx or variant):
-        from drivemamba.model.checkpoint import default_checkpoint
-
-        checkpoint = str(default_checkpoint())
-    return server_runtime(ServerSettings(checkpoint=checkpoint, onnx=onnx, variant=variant, seed=seed, threads=threads))
+    source = {"checkpoint": checkpoint, "onnx": onnx, "variant": variant, "runtime": runtime}
+    return server_runtime(ServerSettings(**source, seed=seed, threads=threads))
 
 
 # --- the evaluation -------------------------------------------------------------------------------

@@ -12,13 +12,10 @@ import sys
 
 
 def load_model(args: argparse.Namespace):
-    """The runtime of the model source the flags name (the embedded default model when none),
-    built by the server's own ``load_runtime`` so that served and evaluated weights agree."""
-    from drivemamba.server.models import load_runtime
-    from drivemamba.server.settings import ServerSettings
+    """The runtime of the model source the flags name (the embedded default model when none)."""
+    from drivemamba.eval.closed_loop import load_runtime
 
-    source = {"checkpoint": args.checkpoint, "onnx": args.onnx, "variant": args.variant, "runtime": args.runtime}
-    return load_runtime(ServerSettings(**source, seed=args.seed, threads=args.threads))
+    return load_runtime(args.checkpoint, args.onnx, args.variant, args.seed, args.threads, args.runtime)
 
 
 def _evaluate(args: argparse.Namespace) -> int:
