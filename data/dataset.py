@@ -252,6 +252,10 @@ class DriveLogDataset(torch.utils.data.Dataset):
             depth = depth[top:] if top >= 0 else np.pad(depth, ((-top, 0), (0, 0)))
         return depth
 
+    def can_bus(self, index: int) -> np.ndarray:
+        """The CAN bus of item ``index`` (CAN_BUS_FIELDS order), without reading anything else."""
+        return self._can_bus(self.samples[index])
+
     def _can_bus(self, token: str) -> np.ndarray:
         stored = self.extras.get("can_bus", {}).get("samples", {})
         if token in stored:

@@ -68,6 +68,8 @@ def load_checkpoint(folder: str | Path, **overrides) -> DriveMamba:
         setattr(cfg, name, value)
     model = DriveMamba(cfg)  # on the CPU: its non-persistent buffers (pixel grids, ...) are built here
     missing, unexpected = model.load_state_dict(load_file(folder / WEIGHTS), strict=False)
+    # Checkpoints from before the CAN bus was standardised took it raw: identity statistics.
+    missing = [name for name in missing if name not in ("can_bus_mean", "can_bus_std")]
     if missing or unexpected:
         raise ValueError(f"checkpoint {folder} does not fit its config: missing {missing}, unexpected {unexpected}")
     return model.eval()

@@ -7,7 +7,7 @@ One call processes one frame of a batch of streams::
 
 The frame's images become sensor tokens with depth-based 3D points (``image_tokens``); the task
 tokens are learnable agent and point-level map queries with reference points spread over the
-range, an ego query from the CAN bus (Linear + ReLU) and waypoint tokens. Each decoder block
+range, an ego query from the standardised CAN bus (Linear + ReLU) and waypoint tokens. Each decoder block
 runs three B-Mamba layers, each on its own serialised sequence (joint modelling):
 
 1. view correspondence learning (VCL): task tokens with the sensor tokens;
@@ -156,11 +156,25 @@ class DriveMamba(nn.Module):
         self.agent_ref = nn.Parameter(torch.rand(cfg.num_agent_queries, 2))
         self.map_ref = nn.Parameter(torch.rand(cfg.num_map_queries, 2))
         self.ego_query = nn.Sequential(nn.Linear(cfg.can_bus_dim, c), nn.ReLU())
+        # The CAN bus is standardised before the paper's Linear + ReLU. Raw, a speed of 0-30 m/s
+        # mostly scales one direction of the ego query, and every LayerNorm after it (the
+        # pre-norm Mamba layers, the heads) divides scale away: the planner could hardly see
+        # the ego's speed. The trainer sets these from its training data (saved with the
+        # weights); identity until then.
+        self.register_buffer("can_bus_mean", torch.zeros(cfg.can_bus_dim))
+        self.register_buffer("can_bus_std", torch.ones(cfg.can_bus_dim))
         self.memory_content_norm = memory_ops.MotionLayerNorm(c)
         self.memory_pos_norm = memory_ops.MotionLayerNorm(c)
         self.blocks = nn.ModuleList(DecoderBlock(cfg, i) for i in range(cfg.num_layers))
         task_ids = [AGENT] * cfg.num_agent_queries + [MAP] * cfg.num_map_queries + [EGO] * (1 + cfg.num_waypoints)
         self.register_buffer("task_ids", torch.tensor(task_ids), persistent=False)
+
+    def set_can_bus_statistics(self, mean: Tensor, std: Tensor) -> None:
+        """The per-field mean and standard deviation [can_bus_dim] that standardise the CAN bus."""
+        if mean.shape != self.can_bus_mean.shape or std.shape != self.can_bus_std.shape or not (std > 0).all():
+            raise ValueError(f"CAN bus statistics must be [{self.cfg.can_bus_dim}] with a positive std")
+        self.can_bus_mean.copy_(mean)
+        self.can_bus_std.copy_(std)
 
     def initial_state(self, batch_size: int, device: torch.device | str | None = None) -> dict[str, Tensor]:
         """Empty memory for ``batch_size`` new streams."""
@@ -198,7 +212,8 @@ class DriveMamba(nn.Module):
                 memory = self._memory_tokens(state, frame)
 
         # task tokens and their initial references
-        ego = self.ego_query(frame["can_bus"]).unsqueeze(1)  # [B, 1, C]
+        can_bus = (frame["can_bus"] - self.can_bus_mean) / self.can_bus_std
+        ego = self.ego_query(can_bus).unsqueeze(1)  # [B, 1, C]
         task = torch.cat(
             [
                 self.agent_queries.expand(batch, -1, -1),

@@ -4,6 +4,7 @@ server serves when no model is named."""
 from __future__ import annotations
 
 import httpx
+import pytest
 import torch
 from safetensors import safe_open
 
@@ -52,3 +53,40 @@ def test_the_server_serves_the_default_model_when_none_is_named(running_server, 
     nano = DriveMambaConfig.variant("nano")
     assert (info["name"], info["runtime"]) == (DEFAULT_MODEL_NAME, "torch")
     assert (info["image_width"], info["image_height"]) == (nano.image_width, nano.image_height)
+
+
+def test_the_can_bus_is_standardised_by_statistics_saved_with_the_weights(tmp_path):
+    torch.manual_seed(0)
+    cfg = DriveMambaConfig.variant("test")
+    model = DriveMamba(cfg).eval()
+    frame = example_frame(cfg, 1, seed=0)
+    mean = torch.linspace(1.0, 7.0, cfg.can_bus_dim)
+    std = torch.linspace(0.5, 2.0, cfg.can_bus_dim)
+    with torch.no_grad():
+        raw, _ = model({**frame, "can_bus": (frame["can_bus"] - mean) / std}, model.initial_state(1))
+        model.set_can_bus_statistics(mean, std)
+        standardised, _ = model(frame, model.initial_state(1))
+        loaded = load_checkpoint(save_checkpoint(model, tmp_path / "run"))
+        again, _ = loaded(frame, loaded.initial_state(1))
+    torch.testing.assert_close(standardised["plan"], raw["plan"])
+    assert torch.equal(loaded.can_bus_mean, mean) and torch.equal(loaded.can_bus_std, std)
+    torch.testing.assert_close(again["plan"], standardised["plan"])
+    for bad in (torch.zeros(cfg.can_bus_dim), torch.ones(cfg.can_bus_dim - 1)):
+        with pytest.raises(ValueError, match="CAN bus statistics"):
+            model.set_can_bus_statistics(mean, bad)
+
+
+def test_a_checkpoint_from_before_the_standardisation_loads_as_identity(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    cfg = DriveMambaConfig.variant("test")
+    folder = save_checkpoint(DriveMamba(cfg), tmp_path / "old")
+    tensors = {k: v for k, v in load_file(folder / WEIGHTS).items() if not k.startswith("can_bus_")}
+    save_file(tensors, folder / WEIGHTS)
+    model = load_checkpoint(folder)
+    assert torch.equal(model.can_bus_mean, torch.zeros(cfg.can_bus_dim))
+    assert torch.equal(model.can_bus_std, torch.ones(cfg.can_bus_dim))
+    del tensors[next(k for k in tensors if k.startswith("blocks."))]
+    save_file(tensors, folder / WEIGHTS)
+    with pytest.raises(ValueError, match="does not fit"):
+        load_checkpoint(folder)

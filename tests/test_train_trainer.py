@@ -18,10 +18,12 @@ from drivemamba.model.drivemamba import DriveMamba
 from drivemamba.train import commands
 from drivemamba.train.losses import TERMS
 from drivemamba.train.trainer import (
+    CAN_BUS_STD_FLOOR,
     Trainer,
     TrainOptions,
     learning_rate,
     load_model,
+    can_bus_statistics,
     parameter_groups,
     read_log,
     reset_streams,
@@ -166,6 +168,18 @@ def test_two_processes_train_through_torchrun_and_resume(folder, tmp_path):
     assert json.loads((run / "config.json").read_text())["train"]["processes"] == 2
     memory = torch.load(run / "trainer_state.pt", weights_only=False)["memory"]
     assert memory["memory_valid"].shape[0] == 2  # both processes' streams
+
+
+def test_a_run_standardises_the_can_bus_by_its_training_data(folder, tmp_path):
+    from drivemamba.data.dataset import DriveLogDataset
+
+    dataset = DriveLogDataset(folder, split="synth_train")
+    values = torch.tensor([dataset.can_bus(i).tolist() for i in range(len(dataset))], dtype=torch.float64)
+    mean, std = can_bus_statistics(dataset)
+    torch.testing.assert_close(mean, values.mean(0).float())
+    assert (std >= torch.tensor(CAN_BUS_STD_FLOOR)).all() and (std > 1.0).any()  # the speeds vary
+    trainer = Trainer(CFG, TrainOptions(data=str(folder), out=str(tmp_path / "run"), epochs=1, progress=False))
+    assert torch.equal(trainer.model.can_bus_mean, mean) and torch.equal(trainer.model.can_bus_std, std)
 
 
 @pytest.mark.slow

@@ -35,6 +35,7 @@ from collections.abc import Iterable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -172,6 +173,22 @@ def augment_batch(batch: dict, augmentation: GlobalAugmentation, generator: torc
 # --- pieces of the loop --------------------------------------------------------------------
 
 
+# The smallest standard deviation a CAN bus field is divided by (CAN_BUS_FIELDS order: speed,
+# vx, vy in m/s; ax, ay in m/s^2; yaw rate in rad/s; steering): a field that barely varies in
+# the training data (vy on a straight road) must not blow up when it varies at test time.
+CAN_BUS_STD_FLOOR = (1.0, 1.0, 1.0, 0.5, 0.5, 0.05, 0.05)
+
+
+def can_bus_statistics(dataset) -> tuple[Tensor, Tensor]:
+    """Per-field mean and standard deviation (floored) of the CAN bus over ``dataset``'s items,
+    as the model standardises it (``DriveMamba.set_can_bus_statistics``)."""
+    values = torch.tensor(np.stack([dataset.can_bus(i) for i in range(len(dataset))]), dtype=torch.float64)
+    floor = torch.tensor(CAN_BUS_STD_FLOOR, dtype=torch.float64)[: values.shape[1]]
+    floor = torch.cat([floor, floor.new_full((values.shape[1] - len(floor),), 1.0)])
+    std = values.std(dim=0, correction=0).maximum(floor)
+    return values.mean(dim=0).float(), std.float()
+
+
 def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
     """AdamW groups: weight decay for matrices and kernels; none for biases, norm weights (any
     one-dimensional parameter) and parameters flagged ``_no_weight_decay``."""
@@ -290,6 +307,7 @@ class Trainer:
         )
         streams = options.batch_size * self.world
         self._sampler = lambda epoch: StreamBatchSampler(self.dataset, streams, seed=options.seed + epoch)
+        self.model.set_can_bus_statistics(*(t.to(self.device) for t in can_bus_statistics(self.dataset)))
         self.steps_per_epoch = len(self._sampler(0))
         if self.steps_per_epoch == 0:
             raise ValueError(f"{options.data} has no frames for {streams} streams in split {options.split}")

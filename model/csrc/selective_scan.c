@@ -83,22 +83,24 @@ static inline vf vmin(vf a, vf b) { const vi m = a > b; return (vf)(((vi)a & ~m)
 #endif
 
 /* 2^t on a vector; exp(x) is vexp2(x * LOG2E), and the decays fold LOG2E into A once.
- * t = k + f with k = round(t) and |f| <= 1/2; 2^f = 1 + f q(f) with q of degree 4 fitted for
- * relative error (2^f within 2.5e-7, q within 5.3e-7, in float32); 2^k is added straight into
- * the exponent bits. The constant term is exactly 1, so a decay's error shrinks with |f|: a slow
- * decay applied over its ~1/|f| steps of memory drifts by at most ~q's error, not by ~L ulps,
- * and dt = 0 (a masked token) gives exactly 1. The input is
+ * t = k + f with k = round(t) and |f| <= 1/2; 2^f = 1 + f q(f) with q of degree 3 fitted for
+ * relative error (2^f within 3.0e-6 in float32, about 50 ulp: far inside mamba's fp32 test
+ * tolerances, rtol 6e-4); 2^k is added straight into the exponent bits. A degree-4 q (2e-7)
+ * costs one more FMA per state vector and step, and the multiply-add pipes are what bound the
+ * recurrence (it runs within ~15% of their throughput): 12% of the scan's time (N = 16) for 15x
+ * less error that no caller can see. The constant term is exactly 1, so a decay's error
+ * shrinks with |f|: a slow decay applied over its ~1/|f| steps of memory drifts by at most ~q's
+ * error, not by ~L ulps, and dt = 0 (a masked token) gives exactly 1. The input is
  * clamped to [-125, 127], so nothing overflows; 2^-125 stands in for a true underflow (anything
- * it multiplies is flushed to zero soon after). 13 vector operations, no branch, no call. */
+ * it multiplies is flushed to zero soon after). 12 vector operations, no branch, no call. */
 static inline __attribute__((always_inline)) vf vexp2_in_range(vf t) { /* t in [-125, 127] */
     const float magic = 12582912.0f; /* 1.5 * 2^23: adding it rounds to an integer */
     const vf shifted = t + magic; /* round(t) sits in the low mantissa bits */
     const vf f = t - (shifted - magic);
-    vf q = splat(1.333353575e-03f);
-    q = q * f + 9.666245431e-03f;
-    q = q * f + 5.550500378e-02f;
-    q = q * f + 2.402235121e-01f;
-    q = q * f + 6.931471229e-01f;
+    vf q = splat(9.583296254e-03f);
+    q = q * f + 5.590562150e-02f;
+    q = q * f + 2.402407974e-01f;
+    q = q * f + 6.931242347e-01f;
     const vf p = q * f + 1.0f;
     return (vf)((vi)p + ((vi)shifted << 23)); /* p * 2^round(t); the magic's bits shift out */
 }
