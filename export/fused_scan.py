@@ -1,27 +1,29 @@
 """The selective scan as one ONNX node, for runtimes with a fused kernel.
 
 Exported with ``scan="fused"``, every selective scan of the model becomes one node
-``ai.onnx.contrib::SelectiveScan`` (inputs u, delta, A, B, C, D, z, delta_bias; attribute
+``drivemamba::SelectiveScan`` (inputs u, delta, A, B, C, D, z, delta_bias; attribute
 ``delta_softplus``) instead of the few hundred plain operators of the chunked form. Stock
-onnxruntime cannot run such a file; ``OnnxRuntime`` registers a kernel for the node through
-onnxruntime-extensions' Python custom operators, and that kernel is the native C scan
-(``model/ssm_native.py``) on the session's buffers. The plain export (``scan="plain"``, the
-default) stays the portable file; the benchmark measures both.
+onnxruntime cannot run such a file; ``OnnxRuntime`` loads this package's custom-operator
+library into the session (``csrc/ort_selective_scan.c``, built with the native scan kernel
+``model/csrc/selective_scan.c`` on first use, like the ``native`` backend), whose kernel reads
+the node's inputs and writes its output in onnxruntime's own buffers. The plain export
+(``scan="plain"``, the default) stays the portable file; the benchmark measures both.
 
 Pieces: a torch custom operator ``drivemamba::selective_scan`` (the model calls it when its scan
 backend is ``"fused_op"``, as export sets it), its translation to the ONNX node for
-torch.onnx's exporter, and the onnxruntime kernel.
+torch.onnx's exporter, and the onnxruntime library.
 """
 
 from __future__ import annotations
 
+import ctypes
 import functools
+from pathlib import Path
 
-import numpy as np
 import torch
 from torch import Tensor
 
-DOMAIN = "ai.onnx.contrib"  # the domain onnxruntime-extensions serves Python operators in
+DOMAIN = "drivemamba"  # the node's ONNX domain; the library registers its kernel there
 OP_TYPE = "SelectiveScan"
 
 
@@ -80,23 +82,17 @@ def onnx_translation_table() -> dict:
     return {torch.ops.drivemamba.selective_scan.default: translate}
 
 
+LIBRARY_SOURCE = Path(__file__).with_name("csrc") / "ort_selective_scan.c"
+
+
 @functools.cache
-def register_onnxruntime_kernel() -> str:
-    """Register the node's kernel with onnxruntime-extensions; returns the library path that a
-    session's options must load (``register_custom_ops_library``)."""
-    from onnxruntime_extensions import PyOp, get_library_path, onnx_op
+def onnxruntime_library(threads: int | None = None) -> str:
+    """The path of the onnxruntime custom-operator library that runs the node (compiled into the
+    cache on first use), for ``SessionOptions.register_custom_ops_library``. ``threads``: the
+    scan's threads (default: OpenMP's, the number of cores). RuntimeError without a compiler."""
+    from drivemamba.model.ssm_native import SOURCE, compile_library
 
-    from drivemamba.model.ssm_native import selective_scan_native
-
-    @onnx_op(
-        op_type=OP_TYPE,
-        inputs=[PyOp.dt_float] * 8,
-        outputs=[PyOp.dt_float],
-        attrs={"delta_softplus": PyOp.dt_int64},
-    )
-    def selective_scan_kernel(u, delta, A, B, C, D, z, delta_bias, **attrs) -> np.ndarray:
-        args = (torch.from_numpy(np.ascontiguousarray(a)) for a in (u, delta, A, B, C, D, z, delta_bias))
-        with torch.inference_mode():
-            return selective_scan_native(*args, delta_softplus=bool(attrs.get("delta_softplus", 0))).numpy()
-
-    return get_library_path()
+    path = compile_library("ort_selective_scan", [LIBRARY_SOURCE, SOURCE])
+    # onnxruntime dlopens the same file, so this handle's setting is the one its kernel reads
+    ctypes.CDLL(str(path)).drivemamba_ort_set_threads(ctypes.c_int(threads or 0))
+    return str(path)

@@ -93,9 +93,9 @@ class OnnxRuntime(Runtime):
         options.log_severity_level = 3  # errors only: its constant-folding notes are not for users
         options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
         if read_metadata(path).get("drivemamba.scan") == "fused":  # the fused scan's kernel
-            from drivemamba.export.fused_scan import register_onnxruntime_kernel
+            from drivemamba.export.fused_scan import onnxruntime_library
 
-            options.register_custom_ops_library(register_onnxruntime_kernel())
+            options.register_custom_ops_library(onnxruntime_library(options.intra_op_num_threads))
         start = time.perf_counter()
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         load_seconds = time.perf_counter() - start

@@ -136,11 +136,17 @@ class BiMamba(nn.Module):
 
     def forward(self, hidden: Tensor, valid: Tensor | None = None) -> Tensor:
         """hidden: [batch, L, d_model]; valid: [batch, L] bool (True = a real token) or None."""
-        x, z = self.in_proj(hidden).transpose(1, 2).chunk(2, dim=1)  # each [batch, d_inner, L]
-        y_forward = self.forward_ssm(x, z, valid, self.backend)
+        xz = self.in_proj(hidden)  # [batch, L, 2 d_inner]
+        x, z = xz.transpose(1, 2).chunk(2, dim=1)  # each [batch, d_inner, L]
+        y_forward = self.forward_ssm(x, z, valid, self.backend).transpose(1, 2)
+        # The backward direction: the same x and z, flipped along the sequence. The flips are
+        # taken on the [batch, L, channels] layout, where a token is a contiguous row (flipping
+        # the innermost axis instead, as [batch, d_inner, L] would, costs onnxruntime ~2 ms a
+        # call for nano: its Slice with step -1 copies element by element).
+        x_b, z_b = xz.flip(1).transpose(1, 2).chunk(2, dim=1)
         flipped_valid = None if valid is None else valid.flip(-1)
-        y_backward = self.backward_ssm(x.flip(-1), z.flip(-1), flipped_valid, self.backend).flip(-1)
-        return self.out_proj(((y_forward + y_backward) / 2).transpose(1, 2))
+        y_backward = self.backward_ssm(x_b, z_b, flipped_valid, self.backend).transpose(1, 2).flip(1)
+        return self.out_proj((y_forward + y_backward) / 2)
 
 
 class BiMambaBlock(nn.Module):

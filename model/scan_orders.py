@@ -340,15 +340,22 @@ def _expand_index(perm: Tensor, like: Tensor) -> Tensor:
 
 def apply_order(tokens: Tensor, perm: Tensor) -> Tensor:
     """Tokens [batch, L, ...] (embeddings [B, L, C], masks [B, L], positions ...) in the order perm:
-    out[:, k] = tokens[:, perm[:, k]]."""
-    return torch.gather(tokens, 1, _expand_index(perm, tokens))
+    out[:, k] = tokens[:, perm[:, k]].
+
+    A gather of whole rows from the batch flattened ([B * L, ...] by one index [B * L]), not a
+    gather along dim 1 with perm expanded to the tokens' shape: the same values, but it exports
+    to one ONNX Gather that copies rows, where GatherElements / ScatterElements walk an index as
+    large as the tokens element by element (~2 ms a call for nano in onnxruntime)."""
+    batch, length = perm.shape
+    offsets = torch.arange(batch, device=perm.device, dtype=perm.dtype).unsqueeze(1) * tokens.shape[1]
+    rows = tokens.reshape(batch * tokens.shape[1], *tokens.shape[2:])
+    return rows[(perm + offsets).reshape(-1)].reshape(batch, length, *tokens.shape[2:])
 
 
 def undo_order(sorted_tokens: Tensor, perm: Tensor) -> Tensor:
-    """The inverse of apply_order: each token back in its original slot (a scatter by perm, so no
-    inverse permutation has to be computed)."""
-    index = _expand_index(perm, sorted_tokens)
-    return torch.zeros_like(sorted_tokens).scatter(1, index, sorted_tokens)
+    """The inverse of apply_order: each token back in its original slot (``apply_order`` by the
+    inverse permutation, which costs one small scatter of indices)."""
+    return apply_order(sorted_tokens, invert_order(perm))
 
 
 def invert_order(perm: Tensor) -> Tensor:

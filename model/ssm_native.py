@@ -60,14 +60,16 @@ def _cpu_signature() -> str:
         return platform.processor()
 
 
-def _build() -> Path:
-    """Compile the kernel into the cache (once per source, flags and processor); its path."""
+def compile_library(name: str, sources: list[Path]) -> Path:
+    """Compile C ``sources`` into one shared library in the cache (once per source, flags and
+    processor) with the kernel's flags; its path. RuntimeError without a compiler or on errors."""
     compiler = _compiler()
     if compiler is None:
         raise RuntimeError("no C compiler found (set DRIVEMAMBA_CC or CC, or install gcc)")
-    source = SOURCE.read_bytes()
-    key = hashlib.sha256(source + " ".join(FLAGS).encode() + _cpu_signature().encode()).hexdigest()[:16]
-    target = _cache_dir() / f"selective_scan-{key}.so"
+    digest = hashlib.sha256(" ".join(FLAGS).encode() + _cpu_signature().encode())
+    for source in sources:
+        digest.update(source.read_bytes())
+    target = _cache_dir() / f"{name}-{digest.hexdigest()[:16]}.so"
     if target.exists():
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -75,10 +77,11 @@ def _build() -> Path:
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         partial = Path(tmp) / target.name
         result = subprocess.run(
-            [compiler, *FLAGS, str(SOURCE), "-o", str(partial), "-lm"], capture_output=True, text=True
+            [compiler, *FLAGS, *map(str, sources), "-o", str(partial), "-lm"], capture_output=True, text=True
         )
         if result.returncode != 0:
-            raise RuntimeError(f"compiling {SOURCE.name} failed:\n{result.stderr.strip()}")
+            names = ", ".join(source.name for source in sources)
+            raise RuntimeError(f"compiling {names} failed:\n{result.stderr.strip()}")
         os.replace(partial, target)
     return target
 
@@ -87,7 +90,7 @@ def _build() -> Path:
 def _library() -> ctypes.CDLL | str:
     """The loaded kernel library, or the reason it could not be had."""
     try:
-        lib = ctypes.CDLL(str(_build()))
+        lib = ctypes.CDLL(str(compile_library("selective_scan", [SOURCE])))
     except (RuntimeError, OSError) as error:
         return str(error)
     p, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int

@@ -84,7 +84,7 @@ def test_the_fused_scan_is_one_node_per_scan_and_agrees_with_torch(test_export_f
     cfg = model.cfg
     layers = sum(x for x in (cfg.use_vcl, cfg.use_ltf, cfg.use_trm))
     assert len(scans) == 2 * layers * cfg.num_layers  # two directions per B-Mamba layer
-    assert {n.domain for n in scans} == {"ai.onnx.contrib"}
+    assert {n.domain for n in scans} == {"drivemamba"}
     assert read_metadata(path)["drivemamba.scan"] == "fused"
     assert_runtimes_agree(model, path)
 
@@ -100,3 +100,63 @@ def test_runtime_metadata_and_warmup(test_export):
     assert runtime.info.runtime == "onnxruntime" and runtime.info.batch_size == 1
     assert runtime.config == model.cfg
     assert runtime.warmup(frames=1) > 0
+
+
+def _one_scan_session(softplus: int):
+    """An onnxruntime session over one drivemamba::SelectiveScan node, with the package's library."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    from drivemamba.export.fused_scan import DOMAIN, INPUTS, onnxruntime_library
+
+    node = helper.make_node("SelectiveScan", list(INPUTS), ["out"], domain=DOMAIN, delta_softplus=softplus)
+    inputs = [helper.make_tensor_value_info(name, TensorProto.FLOAT, None) for name in INPUTS]
+    graph = helper.make_graph([node], "scan", inputs, [helper.make_tensor_value_info("out", TensorProto.FLOAT, None)])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid(DOMAIN, 1)])
+    options = ort.SessionOptions()
+    options.register_custom_ops_library(onnxruntime_library(1))
+    return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+
+
+@pytest.mark.parametrize(("batch", "n", "length", "softplus"), [(1, 16, 64, 1), (2, 5, 37, 0), (3, 9, 1, 1)])
+def test_the_onnxruntime_scan_kernel_matches_the_reference(batch, n, length, softplus):
+    from drivemamba.model.ssm import selective_scan
+
+    g = torch.Generator().manual_seed(batch * 100 + n)
+    d = 6
+    feeds = {
+        "u": torch.randn(batch, d, length, generator=g),
+        "delta": torch.rand(batch, d, length, generator=g) * 2 - (1 if softplus else 0),
+        "A": -torch.rand(d, n, generator=g) * 3,
+        "B": torch.randn(batch, n, length, generator=g),
+        "C": torch.randn(batch, n, length, generator=g),
+        "D": torch.randn(d, generator=g),
+        "z": torch.randn(batch, d, length, generator=g),
+        "delta_bias": torch.randn(d, generator=g) * 0.1,
+    }
+    session = _one_scan_session(softplus)
+    (out,) = session.run(None, {k: v.numpy() for k, v in feeds.items()})
+    expected = selective_scan(**feeds, delta_softplus=bool(softplus), backend="reference")
+    torch.testing.assert_close(torch.from_numpy(out), expected, rtol=6e-4, atol=2e-3)
+
+
+def test_the_onnxruntime_scan_kernel_refuses_mismatched_shapes():
+    import onnxruntime as ort
+
+    feeds = {
+        "u": np.zeros((1, 4, 10), np.float32),
+        "delta": np.zeros((1, 4, 10), np.float32),
+        "A": np.zeros((4, 8), np.float32),
+        "B": np.zeros((1, 8, 9), np.float32),  # L 9, not 10
+        "C": np.zeros((1, 8, 10), np.float32),
+        "D": np.zeros(4, np.float32),
+        "z": np.zeros((1, 4, 10), np.float32),
+        "delta_bias": np.zeros(4, np.float32),
+    }
+    session = _one_scan_session(0)
+    with pytest.raises(ort.capi.onnxruntime_pybind11_state.InvalidArgument, match="shapes do not match"):
+        session.run(None, feeds)
+    feeds["B"] = np.zeros((1, 8, 10), np.float32)
+    feeds["A"] = np.zeros((4, 8, 1), np.float32)  # rank 3
+    with pytest.raises(ort.capi.onnxruntime_pybind11_state.InvalidArgument, match="wrong rank"):
+        session.run(None, feeds)

@@ -1,0 +1,249 @@
+/* The fused selective-scan node, drivemamba::SelectiveScan, as an onnxruntime custom operator.
+ *
+ * onnxruntime loads this library (SessionOptions.register_custom_ops_library) and calls its
+ * RegisterCustomOps, which adds the operator's domain to the session options. The kernel reads
+ * the node's eight inputs in place (u, delta, z [batch, d, L]; A [d, N]; B, C [batch, N, L];
+ * D, delta_bias [d]; attribute delta_softplus), lays B and C out as [batch, L, N] with N padded to
+ * a multiple of 8 (the layout of ../../model/csrc/selective_scan.c, linked into the same library),
+ * and writes the output straight into onnxruntime's buffer: no copy through Python.
+ *
+ * The ABI is declared here, not included: onnxruntime's Python wheel ships no C headers. Only
+ * what this file uses is declared, at the positions onnxruntime's C API fixes for good (its
+ * function table is append-only; positions checked against onnxruntime 1.32's own table and a
+ * live custom op). OrtApi slots used (zero-based): 0 CreateStatus, 26 CreateCustomOpDomain,
+ * 27 CustomOpDomain_Add, 28 AddCustomOpDomain, 51 GetTensorMutableData, 60 GetTensorElementType,
+ * 61 GetDimensionsCount, 62 GetDimensions, 65 GetTensorTypeAndShape, 86
+ * KernelInfoGetAttribute_int64, 88 KernelContext_GetInputCount, 90 KernelContext_GetInput, 91
+ * KernelContext_GetOutput, 93 ReleaseStatus, 99 ReleaseTensorTypeAndShapeInfo. The operator
+ * struct is OrtCustomOp at version 16, the first with CreateKernelV2 / KernelComputeV2 (which
+ * return an error status instead of aborting).
+ */
+#include <omp.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* --- the parts of onnxruntime's C ABI this file uses ------------------------------------- */
+
+typedef struct OrtStatus OrtStatus;
+typedef struct OrtValue OrtValue;
+typedef struct OrtKernelInfo OrtKernelInfo;
+typedef struct OrtKernelContext OrtKernelContext;
+typedef struct OrtSessionOptions OrtSessionOptions;
+typedef struct OrtCustomOpDomain OrtCustomOpDomain;
+typedef struct OrtTensorTypeAndShapeInfo OrtTensorTypeAndShapeInfo;
+
+enum { ORT_INVALID_ARGUMENT = 2, ORT_FAIL = 1 };                 /* OrtErrorCode */
+enum { ELEMENT_UNDEFINED = 0, ELEMENT_FLOAT = 1 };               /* ONNXTensorElementDataType */
+enum { INPUT_OUTPUT_REQUIRED = 0 };                              /* OrtCustomOpInputOutputCharacteristic */
+enum { MEM_TYPE_DEFAULT = 0 };                                   /* OrtMemType */
+#define API_VERSION 16   /* the OrtApi version asked for and the OrtCustomOp version given */
+#define API_SLOTS 100    /* the slots up to the last one used */
+
+typedef struct {         /* OrtApi, as an array of function pointers */
+    void *slot[API_SLOTS];
+} OrtApi;
+
+typedef struct {
+    const OrtApi *(*GetApi)(uint32_t version);
+    const char *(*GetVersionString)(void);
+} OrtApiBase;
+
+typedef struct OrtCustomOp OrtCustomOp;
+struct OrtCustomOp {
+    uint32_t version;
+    void *(*CreateKernel)(const OrtCustomOp *, const OrtApi *, const OrtKernelInfo *);
+    const char *(*GetName)(const OrtCustomOp *);
+    const char *(*GetExecutionProviderType)(const OrtCustomOp *);
+    int (*GetInputType)(const OrtCustomOp *, size_t index);
+    size_t (*GetInputTypeCount)(const OrtCustomOp *);
+    int (*GetOutputType)(const OrtCustomOp *, size_t index);
+    size_t (*GetOutputTypeCount)(const OrtCustomOp *);
+    void (*KernelCompute)(void *kernel, OrtKernelContext *);
+    void (*KernelDestroy)(void *kernel);
+    int (*GetInputCharacteristic)(const OrtCustomOp *, size_t index);
+    int (*GetOutputCharacteristic)(const OrtCustomOp *, size_t index);
+    int (*GetInputMemoryType)(const OrtCustomOp *, size_t index);
+    int (*GetVariadicInputMinArity)(const OrtCustomOp *);
+    int (*GetVariadicInputHomogeneity)(const OrtCustomOp *);
+    int (*GetVariadicOutputMinArity)(const OrtCustomOp *);
+    int (*GetVariadicOutputHomogeneity)(const OrtCustomOp *);
+    OrtStatus *(*CreateKernelV2)(const OrtCustomOp *, const OrtApi *, const OrtKernelInfo *, void **kernel);
+    OrtStatus *(*KernelComputeV2)(void *kernel, OrtKernelContext *);
+    void *later_versions[8]; /* InferOutputShapeFn ... ReleaseAliasMap: read from version 17 on */
+};
+
+/* The slots, typed. */
+#define API(api, index, type) ((type)(api)->slot[index])
+#define CreateStatus(api) API(api, 0, OrtStatus *(*)(int, const char *))
+#define CreateCustomOpDomain(api) API(api, 26, OrtStatus *(*)(const char *, OrtCustomOpDomain **))
+#define CustomOpDomain_Add(api) API(api, 27, OrtStatus *(*)(OrtCustomOpDomain *, const OrtCustomOp *))
+#define AddCustomOpDomain(api) API(api, 28, OrtStatus *(*)(OrtSessionOptions *, OrtCustomOpDomain *))
+#define GetTensorMutableData(api) API(api, 51, OrtStatus *(*)(OrtValue *, void **))
+#define GetTensorElementType(api) API(api, 60, OrtStatus *(*)(const OrtTensorTypeAndShapeInfo *, int *))
+#define GetDimensionsCount(api) API(api, 61, OrtStatus *(*)(const OrtTensorTypeAndShapeInfo *, size_t *))
+#define GetDimensions(api) API(api, 62, OrtStatus *(*)(const OrtTensorTypeAndShapeInfo *, int64_t *, size_t))
+#define GetTensorTypeAndShape(api) API(api, 65, OrtStatus *(*)(const OrtValue *, OrtTensorTypeAndShapeInfo **))
+#define KernelInfoGetAttribute_int64(api) API(api, 86, OrtStatus *(*)(const OrtKernelInfo *, const char *, int64_t *))
+#define KernelContext_GetInputCount(api) API(api, 88, OrtStatus *(*)(const OrtKernelContext *, size_t *))
+#define KernelContext_GetInput(api) API(api, 90, OrtStatus *(*)(const OrtKernelContext *, size_t, const OrtValue **))
+#define KernelContext_GetOutput(api) \
+    API(api, 91, OrtStatus *(*)(OrtKernelContext *, size_t, const int64_t *, size_t, OrtValue **))
+#define ReleaseStatus(api) API(api, 93, void (*)(OrtStatus *))
+#define ReleaseTensorTypeAndShapeInfo(api) API(api, 99, void (*)(OrtTensorTypeAndShapeInfo *))
+
+/* --- the scan kernel (../../model/csrc/selective_scan.c) ----------------------------------- */
+
+int drivemamba_scan_fwd(const float *u, const float *delta, const float *A, const float *B, const float *C,
+                        const float *D, const float *z, const float *bias, int softplus, float *out,
+                        float *ypre, int64_t batch, int64_t d, int64_t L, int64_t N, int n_threads);
+
+#define VECTOR_WIDTH 8
+#define MAX_STATE 256
+#define INPUTS 8 /* u, delta, A, B, C, D, z, delta_bias */
+
+static int scan_threads = 0; /* 0: OpenMP's default */
+
+/* The threads the scan runs on (the runtime sets its session's intra-op count). */
+void drivemamba_ort_set_threads(int threads) { scan_threads = threads > 0 ? threads : 0; }
+
+/* --- the kernel --------------------------------------------------------------------------- */
+
+typedef struct {
+    const OrtApi *api;
+    int softplus;
+} kernel;
+
+/* Evaluate a call returning OrtStatus*; on an error, return it from the enclosing function. */
+#define TRY(call)                         \
+    do {                                  \
+        OrtStatus *status_ = (call);      \
+        if (status_) return status_;      \
+    } while (0)
+
+static OrtStatus *error(const OrtApi *api, int code, const char *message) {
+    return CreateStatus(api)(code, message);
+}
+
+/* Input i's float data and shape (rank must be `rank`). */
+static OrtStatus *tensor(const OrtApi *api, OrtKernelContext *context, size_t i, size_t rank, const float **data,
+                         int64_t *dims) {
+    const OrtValue *value = NULL;
+    TRY(KernelContext_GetInput(api)(context, i, &value));
+    if (!value) return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan: an input is missing");
+    OrtTensorTypeAndShapeInfo *info = NULL;
+    TRY(GetTensorTypeAndShape(api)(value, &info));
+    int type = ELEMENT_UNDEFINED;
+    size_t count = 0;
+    OrtStatus *status = GetTensorElementType(api)(info, &type);
+    if (!status) status = GetDimensionsCount(api)(info, &count);
+    if (!status && count == rank) status = GetDimensions(api)(info, dims, rank);
+    ReleaseTensorTypeAndShapeInfo(api)(info);
+    if (status) return status;
+    if (type != ELEMENT_FLOAT) return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan: inputs must be float32");
+    if (count != rank) return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan: an input has the wrong rank");
+    return GetTensorMutableData(api)((OrtValue *)value, (void **)data);
+}
+
+static OrtStatus *compute(void *op_kernel, OrtKernelContext *context) {
+    const kernel *k = op_kernel;
+    const OrtApi *api = k->api;
+    static const size_t ranks[INPUTS] = {3, 3, 2, 3, 3, 1, 3, 1};
+    const float *in[INPUTS];
+    int64_t dims[INPUTS][3];
+    size_t count = 0;
+    TRY(KernelContext_GetInputCount(api)(context, &count));
+    if (count != INPUTS) return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan takes 8 inputs");
+    for (size_t i = 0; i < INPUTS; ++i) TRY(tensor(api, context, i, ranks[i], &in[i], dims[i]));
+    const int64_t batch = dims[0][0], d = dims[0][1], L = dims[0][2], N = dims[2][1];
+    int fits = dims[2][0] == d && dims[5][0] == d && dims[7][0] == d && N > 0 && N <= MAX_STATE;
+    for (int i = 1; i < INPUTS; i += 5) /* delta (1), z (6): like u */
+        fits = fits && dims[i][0] == batch && dims[i][1] == d && dims[i][2] == L;
+    for (int i = 3; i <= 4; ++i) /* B, C: [batch, N, L] */
+        fits = fits && dims[i][0] == batch && dims[i][1] == N && dims[i][2] == L;
+    if (!fits) return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan: input shapes do not match (see the schema)");
+
+    OrtValue *output = NULL;
+    TRY(KernelContext_GetOutput(api)(context, 0, dims[0], 3, &output));
+    float *out = NULL;
+    TRY(GetTensorMutableData(api)(output, (void **)&out));
+    if (batch * d * L == 0) return NULL;
+
+    /* A [d, Np] and B, C [batch, L, Np], N padded with zeros: a padded state never decays
+     * (A = 0), never receives (B = 0) and is never read (C = 0). */
+    const int64_t Np = (N + VECTOR_WIDTH - 1) / VECTOR_WIDTH * VECTOR_WIDTH;
+    float *A = calloc((size_t)(d * Np + 2 * batch * L * Np), sizeof(float));
+    if (!A) return error(api, ORT_FAIL, "SelectiveScan: out of memory");
+    float *B = A + d * Np, *C = B + batch * L * Np;
+    for (int64_t c = 0; c < d; ++c) memcpy(A + c * Np, in[2] + c * N, sizeof(float) * (size_t)N);
+    for (int64_t b = 0; b < batch; ++b)
+        for (int64_t n = 0; n < N; ++n)
+            for (int64_t t = 0; t < L; ++t) {
+                B[(b * L + t) * Np + n] = in[3][(b * N + n) * L + t];
+                C[(b * L + t) * Np + n] = in[4][(b * N + n) * L + t];
+            }
+    const int threads = scan_threads ? scan_threads : omp_get_max_threads();
+    const int failed = drivemamba_scan_fwd(in[0], in[1], A, B, C, in[5], in[6], in[7], k->softplus, out, NULL,
+                                           batch, d, L, Np, threads);
+    free(A);
+    return failed ? error(api, ORT_FAIL, "SelectiveScan: the scan kernel failed") : NULL;
+}
+
+/* --- the operator ------------------------------------------------------------------------- */
+
+static OrtStatus *create_kernel(const OrtCustomOp *op, const OrtApi *api, const OrtKernelInfo *info, void **out) {
+    (void)op;
+    int64_t softplus = 0;
+    OrtStatus *status = KernelInfoGetAttribute_int64(api)(info, "delta_softplus", &softplus);
+    if (status) ReleaseStatus(api)(status); /* absent: no softplus, the schema's default */
+    kernel *k = malloc(sizeof(kernel));
+    if (!k) return error(api, ORT_FAIL, "SelectiveScan: out of memory");
+    k->api = api;
+    k->softplus = softplus != 0;
+    *out = k;
+    return NULL;
+}
+
+static void destroy_kernel(void *k) { free(k); }
+static const char *op_name(const OrtCustomOp *op) { (void)op; return "SelectiveScan"; }
+static const char *op_provider(const OrtCustomOp *op) { (void)op; return NULL; } /* the CPU */
+static int float_type(const OrtCustomOp *op, size_t i) { (void)op; (void)i; return ELEMENT_FLOAT; }
+static size_t input_count(const OrtCustomOp *op) { (void)op; return INPUTS; }
+static size_t output_count(const OrtCustomOp *op) { (void)op; return 1; }
+static int required(const OrtCustomOp *op, size_t i) { (void)op; (void)i; return INPUT_OUTPUT_REQUIRED; }
+static int default_memory(const OrtCustomOp *op, size_t i) { (void)op; (void)i; return MEM_TYPE_DEFAULT; }
+static int one(const OrtCustomOp *op) { (void)op; return 1; }
+
+static const OrtCustomOp selective_scan_op = {
+    .version = API_VERSION,
+    .GetName = op_name,
+    .GetExecutionProviderType = op_provider,
+    .GetInputType = float_type,
+    .GetInputTypeCount = input_count,
+    .GetOutputType = float_type,
+    .GetOutputTypeCount = output_count,
+    .KernelDestroy = destroy_kernel,
+    .GetInputCharacteristic = required,
+    .GetOutputCharacteristic = required,
+    .GetInputMemoryType = default_memory,
+    .GetVariadicInputMinArity = one,
+    .GetVariadicInputHomogeneity = one,
+    .GetVariadicOutputMinArity = one,
+    .GetVariadicOutputHomogeneity = one,
+    .CreateKernelV2 = create_kernel,
+    .KernelComputeV2 = compute,
+};
+
+/* onnxruntime's entry point: add the "drivemamba" domain with SelectiveScan to the options. The
+ * domain outlives every session that uses it (onnxruntime keeps the pointer), so it is never
+ * released; one per registration, a few bytes. */
+__attribute__((visibility("default"))) OrtStatus *RegisterCustomOps(OrtSessionOptions *options,
+                                                                    const OrtApiBase *base) {
+    const OrtApi *api = base->GetApi(API_VERSION);
+    if (!api) return NULL; /* a runtime older than 1.16: cannot even report the error */
+    OrtCustomOpDomain *domain = NULL;
+    TRY(CreateCustomOpDomain(api)("drivemamba", &domain));
+    TRY(CustomOpDomain_Add(api)(domain, &selective_scan_op));
+    return AddCustomOpDomain(api)(options, domain);
+}
