@@ -71,7 +71,7 @@ def export_onnx(
     """Write ``model``'s per-frame step as an ONNX file; returns its path.
 
     ``scan="plain"``: the scan in plain operators (stock onnxruntime runs the file);
-    ``scan="fused"``: each scan one ``ai.onnx.contrib::SelectiveScan`` node (``fused_scan``).
+    ``scan="fused"``: each scan one ``drivemamba::SelectiveScan`` node (``fused_scan``).
     """
     import onnx
 

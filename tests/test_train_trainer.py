@@ -197,7 +197,4 @@ def test_the_test_model_overfits_one_scene(tmp_path):
     losses = [r["loss"] for r in read_log(run / "log.csv")]
     assert len(losses) == frames * epochs
     first, last = sum(losses[:frames]) / frames, sum(losses[-frames:]) / frames  # one pass over the scene each
-    # Measured: 70.3 -> 7.2 (9.7x). Issue 9 asks for 10x; what is left is mostly plan_reg and
-    # det_box: the plan head regresses metre-scale offsets from a near-zero start, slow to reach
-    # highway distances (60 m in 3 s) at these learning rates.
-    assert last < first / 5, (first, last)
+    assert last < first / 10, (first, last)  # issue 9's "down by 10x"
