@@ -86,13 +86,18 @@ LIBRARY_SOURCE = Path(__file__).with_name("csrc") / "ort_selective_scan.c"
 
 
 @functools.cache
+def _library_path() -> Path:
+    from drivemamba.model.ssm_native import SOURCE, compile_library
+
+    return compile_library("ort_selective_scan", [LIBRARY_SOURCE, SOURCE])
+
+
 def onnxruntime_library(threads: int | None = None) -> str:
     """The path of the onnxruntime custom-operator library that runs the node (compiled into the
     cache on first use), for ``SessionOptions.register_custom_ops_library``. ``threads``: the
-    scan's threads (default: OpenMP's, the number of cores). RuntimeError without a compiler."""
-    from drivemamba.model.ssm_native import SOURCE, compile_library
-
-    path = compile_library("ort_selective_scan", [LIBRARY_SOURCE, SOURCE])
+    scan's threads (default: OpenMP's, the number of cores), a setting of the loaded library, so
+    the last call's holds for every session in the process. RuntimeError without a compiler."""
+    path = _library_path()
     # onnxruntime dlopens the same file, so this handle's setting is the one its kernel reads
     ctypes.CDLL(str(path)).drivemamba_ort_set_threads(ctypes.c_int(threads or 0))
     return str(path)

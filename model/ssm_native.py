@@ -61,14 +61,16 @@ def _cpu_signature() -> str:
 
 
 def compile_library(name: str, sources: list[Path]) -> Path:
-    """Compile C ``sources`` into one shared library in the cache (once per source, flags and
-    processor) with the kernel's flags; its path. RuntimeError without a compiler or on errors."""
+    """Compile C ``sources`` into one shared library in the cache (once per source, the headers
+    beside them, flags and processor) with the kernel's flags; its path. RuntimeError without a
+    compiler or on errors."""
     compiler = _compiler()
     if compiler is None:
         raise RuntimeError("no C compiler found (set DRIVEMAMBA_CC or CC, or install gcc)")
     digest = hashlib.sha256(" ".join(FLAGS).encode() + _cpu_signature().encode())
-    for source in sources:
-        digest.update(source.read_bytes())
+    headers = sorted({header for source in sources for header in source.parent.glob("*.h")})
+    for path in [*sources, *headers]:
+        digest.update(path.read_bytes())
     target = _cache_dir() / f"{name}-{digest.hexdigest()[:16]}.so"
     if target.exists():
         return target

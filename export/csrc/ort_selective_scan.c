@@ -18,9 +18,10 @@
  * struct is OrtCustomOp at version 16, the first with CreateKernelV2 / KernelComputeV2 (which
  * return an error status instead of aborting).
  */
+#include "../../model/csrc/selective_scan.h"
+
 #include <omp.h>
 #include <stdint.h>
-#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -93,14 +94,8 @@ struct OrtCustomOp {
 #define ReleaseStatus(api) API(api, 93, void (*)(OrtStatus *))
 #define ReleaseTensorTypeAndShapeInfo(api) API(api, 99, void (*)(OrtTensorTypeAndShapeInfo *))
 
-/* --- the scan kernel (../../model/csrc/selective_scan.c) ----------------------------------- */
+/* --- the scan kernel ---------------------------------------------------------------------- */
 
-int drivemamba_scan_fwd(const float *u, const float *delta, const float *A, const float *B, const float *C,
-                        const float *D, const float *z, const float *bias, int softplus, float *out,
-                        float *ypre, int64_t batch, int64_t d, int64_t L, int64_t N, int n_threads);
-
-#define VECTOR_WIDTH 8
-#define MAX_STATE 256
 #define INPUTS 8 /* u, delta, A, B, C, D, z, delta_bias */
 
 static int scan_threads = 0; /* 0: OpenMP's default */
@@ -172,7 +167,7 @@ static OrtStatus *compute(void *op_kernel, OrtKernelContext *context) {
 
     /* A [d, Np] and B, C [batch, L, Np], N padded with zeros: a padded state never decays
      * (A = 0), never receives (B = 0) and is never read (C = 0). */
-    const int64_t Np = (N + VECTOR_WIDTH - 1) / VECTOR_WIDTH * VECTOR_WIDTH;
+    const int64_t Np = (N + VW - 1) / VW * VW;
     float *A = calloc((size_t)(d * Np + 2 * batch * L * Np), sizeof(float));
     if (!A) return error(api, ORT_FAIL, "SelectiveScan: out of memory");
     float *B = A + d * Np, *C = B + batch * L * Np;

@@ -21,6 +21,8 @@
  * vector code is written out because GCC does not vectorise the scalar form (the clamps inside
  * an exp become branches).
  */
+#include "selective_scan.h"
+
 #include <omp.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -32,8 +34,6 @@
 #include <immintrin.h>
 #endif
 
-#define VW 8          /* floats per vector */
-#define MAX_STATE 256 /* largest N */
 #define BWD_CHUNK 64  /* time steps whose states the backward pass holds at once */
 #define LOG2E 1.44269504088896341f
 
