@@ -107,9 +107,9 @@ def export_onnx(
                 dynamo=True,
                 external_data=False,
                 verbose=False,
-                # onnxscript's optimiser takes ~80% of the export time (its rewriter matches
+                # onnxscript's full optimiser takes ~80% of the export time (its rewriter matches
                 # patterns across thousands of nodes) for what onnxruntime's own graph
-                # optimisation does again at load; it is left to onnxruntime.
+                # optimisation does again at load; only its constant folding runs (below).
                 optimize=False,
                 custom_translation_table=translations or None,
             )
@@ -119,6 +119,15 @@ def export_onnx(
             m.backend = backend
         model.train(was_training)
 
+    # onnxruntime cannot fold the CastLike nodes torch's exporter writes (it has no CPU kernel for
+    # them), and what hangs off them stays computed at run time: the zero bias of every bias-free
+    # convolution (which then blocks onnxruntime's Conv + BatchNorm fusion and its NCHWc
+    # convolutions) and the splits (left as SplitToSequence + SequenceAt, which copy). onnxscript's
+    # constant folding, under two seconds here, folds them: nano's fused graph 213 -> 173 ms a frame.
+    from onnxscript.optimizer import fold_constants, remove_unused_nodes
+
+    fold_constants(program.model)
+    remove_unused_nodes(program.model)
     proto = program.model_proto
     metadata = {
         "drivemamba.name": model_name,
