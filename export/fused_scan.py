@@ -1,17 +1,19 @@
 """The selective scan as one ONNX node, for runtimes with a fused kernel.
 
 Exported with ``scan="fused"``, every selective scan of the model becomes one node
-``drivemamba::SelectiveScan`` (inputs u, delta, A, B, C, D, z, delta_bias; attribute
-``delta_softplus``) instead of the few hundred plain operators of the chunked form. Stock
-onnxruntime cannot run such a file; ``OnnxRuntime`` loads this package's custom-operator
-library into the session (``csrc/ort_selective_scan.c``, built with the native scan kernel
-``model/csrc/selective_scan.c`` on first use, like the ``native`` backend), whose kernel reads
-the node's inputs and writes its output in onnxruntime's own buffers. The plain export
-(``scan="plain"``, the default) stays the portable file; the benchmark measures both.
+``drivemamba::SelectiveScan`` (inputs u, delta, A, B, C, D, z, delta_bias; attributes
+``delta_softplus`` and ``layout``: 0 for mamba's [batch, d, L], 1 for the model's [batch, L, d]
+rows, as the model now exports it, with fewer Transpose nodes around each scan) instead of the
+few hundred plain operators of the chunked form. Stock onnxruntime cannot run such a file;
+``OnnxRuntime`` loads this package's custom-operator library into the session
+(``csrc/ort_selective_scan.c``, built with the native scan kernel ``model/csrc/selective_scan.c``
+on first use, like the ``native`` backend), whose kernel reads the node's inputs and writes its
+output in onnxruntime's own buffers. The plain export (``scan="plain"``, the default) stays the
+portable file; the benchmark measures both.
 
-Pieces: a torch custom operator ``drivemamba::selective_scan`` (the model calls it when its scan
-backend is ``"fused_op"``, as export sets it), its translation to the ONNX node for
-torch.onnx's exporter, and the onnxruntime library.
+Pieces: torch custom operators ``drivemamba::selective_scan`` and ``drivemamba::selective_scan_rows``
+(the model calls them when its scan backend is ``"fused_op"``, as export sets it), their
+translation to the ONNX node for torch.onnx's exporter, and the onnxruntime library.
 """
 
 from __future__ import annotations
@@ -44,6 +46,24 @@ def _(u, delta, A, B, C, D, z, delta_bias, delta_softplus):
     return torch.empty_like(u)
 
 
+@torch.library.custom_op("drivemamba::selective_scan_rows", mutates_args=())
+def selective_scan_rows_op(
+    u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor, z: Tensor, delta_bias: Tensor,
+    delta_softplus: bool,
+) -> Tensor:  # fmt: skip
+    """The scan in ``ssm.selective_scan_rows``'s layout (u, delta, z [B, L, d]; B, C [B, L, N]) as
+    one opaque operator (forward only): the node with ``layout = 1``."""
+    from drivemamba.model.ssm_native import selective_scan_native_rows
+
+    with torch.no_grad():
+        return selective_scan_native_rows(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+
+
+@selective_scan_rows_op.register_fake
+def _(u, delta, A, B, C, D, z, delta_bias, delta_softplus):
+    return torch.empty(u.shape, dtype=u.dtype, device=u.device)
+
+
 INPUTS = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
 
 
@@ -60,11 +80,17 @@ def register_onnx_schema():
         OP_TYPE,
         DOMAIN,
         1,
-        doc="mamba_ssm's selective_scan_fn: u, delta, z [B, d, L]; A [d, N]; B, C [B, N, L]; D, delta_bias [d]",
+        doc=(
+            "mamba_ssm's selective_scan_fn: u, delta, z [B, d, L]; A [d, N]; B, C [B, N, L]; D, delta_bias [d]; "
+            "with layout = 1 the sequence axis comes first: u, delta, z, out [B, L, d]; B, C [B, L, N]"
+        ),
         inputs=[defs.OpSchema.FormalParameter(name, "T") for name in INPUTS],
         outputs=[defs.OpSchema.FormalParameter("out", "T")],
         type_constraints=[("T", ["tensor(float)"], "float32 tensors")],
-        attributes=[defs.OpSchema.Attribute("delta_softplus", defs.OpSchema.AttrType.INT, "softplus on delta + bias")],
+        attributes=[
+            defs.OpSchema.Attribute("delta_softplus", defs.OpSchema.AttrType.INT, "softplus on delta + bias"),
+            defs.OpSchema.Attribute("layout", defs.OpSchema.AttrType.INT, "0: mamba's [B, d, L]; 1: [B, L, d]"),
+        ],
     )
     defs.register_schema(schema)
     return schema
@@ -77,9 +103,15 @@ def onnx_translation_table() -> dict:
     scan_node = onnxscript.values.Op(onnxscript.values.Opset(domain=DOMAIN, version=1), OP_TYPE, register_onnx_schema())
 
     def translate(u, delta, A, B, C, D, z, delta_bias, delta_softplus: bool = False):
-        return scan_node(u, delta, A, B, C, D, z, delta_bias, delta_softplus=int(delta_softplus))
+        return scan_node(u, delta, A, B, C, D, z, delta_bias, delta_softplus=int(delta_softplus), layout=0)
 
-    return {torch.ops.drivemamba.selective_scan.default: translate}
+    def translate_rows(u, delta, A, B, C, D, z, delta_bias, delta_softplus: bool = False):
+        return scan_node(u, delta, A, B, C, D, z, delta_bias, delta_softplus=int(delta_softplus), layout=1)
+
+    return {
+        torch.ops.drivemamba.selective_scan.default: translate,
+        torch.ops.drivemamba.selective_scan_rows.default: translate_rows,
+    }
 
 
 LIBRARY_SOURCE = Path(__file__).with_name("csrc") / "ort_selective_scan.c"

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from drivemamba.model.ssm import selective_scan
+from drivemamba.model.ssm import selective_scan_rows
 
 # delta of an invalid token: softplus(-100 + bias) underflows to 0 for any bias below ~10.
 INVALID_DELTA = 100.0
@@ -71,25 +71,27 @@ class _Direction(nn.Module):
         self.D._no_weight_decay = True
 
     def forward(self, x: Tensor, z: Tensor, valid: Tensor | None, backend: str) -> Tensor:
-        """x, z: [batch, d_inner, L]; valid: [batch, L] bool or None. Returns [batch, d_inner, L]."""
-        length = x.shape[-1]
+        """x, z: [batch, L, d_inner] (views of in_proj's output); valid: [batch, L] bool or None.
+        Returns [batch, L, d_inner]. Only the convolution runs channels-first; the scan takes the
+        token rows as they are (``selective_scan_rows``)."""
+        length = x.shape[1]
         if valid is not None:
-            x = x * valid[:, None, :].to(x.dtype)
-        x = F.silu(self.conv1d(x)[..., :length])
-        x_dbl = self.x_proj(x.transpose(1, 2))  # [batch, L, dt_rank + 2N]
+            x = x * valid[..., None].to(x.dtype)
+        x = F.silu(self.conv1d(x.transpose(1, 2))[..., :length]).transpose(1, 2)  # [batch, L, d_inner]
+        x_dbl = self.x_proj(x)  # [batch, L, dt_rank + 2N]
         dt, B, C = torch.split(x_dbl, [self.dt_rank, self.d_state, self.d_state], dim=-1)
-        delta = F.linear(dt, self.dt_proj.weight).transpose(1, 2)  # [batch, d_inner, L]; bias in the scan
+        delta = F.linear(dt, self.dt_proj.weight)  # [batch, L, d_inner]; bias in the scan
         if valid is not None:  # arithmetic, not torch.where: it exports to plain ONNX operators
-            mask = valid[:, None, :].to(x.dtype)
+            mask = valid[..., None].to(x.dtype)
             delta = delta * mask + (mask - 1.0) * INVALID_DELTA
             x = x * mask
         A = -torch.exp(self.A_log.float())
-        return selective_scan(
+        return selective_scan_rows(
             x,
             delta,
             A,
-            B.transpose(1, 2),
-            C.transpose(1, 2),
+            B,
+            C,
             self.D.float(),
             z,
             delta_bias=self.dt_proj.bias.float(),
@@ -137,15 +139,15 @@ class BiMamba(nn.Module):
     def forward(self, hidden: Tensor, valid: Tensor | None = None) -> Tensor:
         """hidden: [batch, L, d_model]; valid: [batch, L] bool (True = a real token) or None."""
         xz = self.in_proj(hidden)  # [batch, L, 2 d_inner]
-        x, z = xz.transpose(1, 2).chunk(2, dim=1)  # each [batch, d_inner, L]
-        y_forward = self.forward_ssm(x, z, valid, self.backend).transpose(1, 2)
+        x, z = xz.chunk(2, dim=-1)  # each [batch, L, d_inner]
+        y_forward = self.forward_ssm(x, z, valid, self.backend)
         # The backward direction: the same x and z, flipped along the sequence. The flips are
         # taken on the [batch, L, channels] layout, where a token is a contiguous row (flipping
         # the innermost axis instead, as [batch, d_inner, L] would, costs onnxruntime ~2 ms a
         # call for nano: its Slice with step -1 copies element by element).
-        x_b, z_b = xz.flip(1).transpose(1, 2).chunk(2, dim=1)
+        x_b, z_b = xz.flip(1).chunk(2, dim=-1)
         flipped_valid = None if valid is None else valid.flip(-1)
-        y_backward = self.backward_ssm(x_b, z_b, flipped_valid, self.backend).transpose(1, 2).flip(1)
+        y_backward = self.backward_ssm(x_b, z_b, flipped_valid, self.backend).flip(1)
         return self.out_proj((y_forward + y_backward) / 2)
 
 

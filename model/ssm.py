@@ -243,6 +243,35 @@ def _auto_backend(u: Tensor) -> str:
     return "chunked"
 
 
+def _check_shapes(
+    u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor | None, z: Tensor | None,
+    delta_bias: Tensor | None, rows: bool = False,
+) -> None:  # fmt: skip
+    """ValueError unless the inputs have mamba's shapes (the module docstring), or with ``rows``
+    those of ``selective_scan_rows`` (the sequence axis before the channels)."""
+
+    def seq(batch: int, channels: int, length: int, name: str) -> tuple[tuple[int, int, int], str]:
+        if rows:
+            return (batch, length, channels), f"[batch, L, {name}]"
+        return (batch, channels, length), f"[batch, {name}, L]"
+
+    if u.dim() != 3 or delta.shape != u.shape:
+        layout = seq(0, 0, 0, "d")[1]
+        raise ValueError(f"u and delta must be {layout} alike, got {tuple(u.shape)}, {tuple(delta.shape)}")
+    batch, d, length = (u.shape[0], u.shape[2], u.shape[1]) if rows else u.shape
+    if A.shape[0] != d or A.dim() != 2:
+        raise ValueError(f"A must be [d={d}, N], got {tuple(A.shape)}")
+    shape, text = seq(batch, A.shape[1], length, "N")
+    for name, t in (("B", B), ("C", C)):
+        if t.shape != shape:
+            raise ValueError(f"{name} must be {text} = {shape}, got {tuple(t.shape)}")
+    if z is not None and z.shape != u.shape:
+        raise ValueError(f"z must be shaped like u {tuple(u.shape)}, got {tuple(z.shape)}")
+    for name, t in (("D", D), ("delta_bias", delta_bias)):
+        if t is not None and t.shape != (d,):
+            raise ValueError(f"{name} must be [d={d}], got {tuple(t.shape)}")
+
+
 def selective_scan(
     u: Tensor,
     delta: Tensor,
@@ -260,21 +289,7 @@ def selective_scan(
     ``auto`` picks the fastest backend for the tensors' device; while tracing for ONNX export it
     picks ``chunked``, the form that exports with plain operators.
     """
-    if u.dim() != 3 or delta.shape != u.shape:
-        raise ValueError(f"u and delta must be [batch, d, L] alike, got {tuple(u.shape)}, {tuple(delta.shape)}")
-    batch, d, length = u.shape
-    if A.shape[0] != d or A.dim() != 2:
-        raise ValueError(f"A must be [d={d}, N], got {tuple(A.shape)}")
-    n = A.shape[1]
-    for name, t in (("B", B), ("C", C)):
-        if t.shape != (batch, n, length):
-            raise ValueError(f"{name} must be [batch, N, L] = {(batch, n, length)}, got {tuple(t.shape)}")
-    if z is not None and z.shape != u.shape:
-        raise ValueError(f"z must be shaped like u {tuple(u.shape)}, got {tuple(z.shape)}")
-    for name, t in (("D", D), ("delta_bias", delta_bias)):
-        if t is not None and t.shape != (d,):
-            raise ValueError(f"{name} must be [d={d}], got {tuple(t.shape)}")
-
+    _check_shapes(u, delta, A, B, C, D, z, delta_bias)
     if backend == "auto":
         backend = _auto_backend(u)
     args = (u, delta, A, B, C, D, z, delta_bias, delta_softplus)
@@ -298,3 +313,46 @@ def selective_scan(
             raise RuntimeError("the cuda backend needs mamba_ssm installed and CUDA tensors")
         return fn(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
     raise ValueError(f"unknown selective-scan backend {backend!r}; choose from auto, {', '.join(BACKENDS)}")
+
+
+def selective_scan_rows(
+    u: Tensor,
+    delta: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Tensor | None = None,
+    z: Tensor | None = None,
+    delta_bias: Tensor | None = None,
+    delta_softplus: bool = False,
+    backend: str = "auto",
+) -> Tensor:
+    """``selective_scan`` with the sequence axis before the channels, as a layer's token rows lie:
+    u, delta, z [batch, L, d]; B, C [batch, L, N]; returns [batch, L, d]. Same maths, same backends.
+
+    ``native`` (where no gradient is needed) and ``fused_op`` read and write the rows where they
+    are, in any strides: no transposes to mamba's [batch, d, L] and back, which cost a Mamba layer
+    about as much as its x_proj in torch and several Transpose nodes per scan in onnxruntime.
+    The other backends, and ``native`` under autograd, run ``selective_scan`` on transposed views.
+    """
+
+    def channels_first(t: Tensor | None) -> Tensor | None:
+        return None if t is None else t.transpose(1, 2)
+
+    _check_shapes(u, delta, A, B, C, D, z, delta_bias, rows=True)
+    if backend == "auto":
+        backend = _auto_backend(u)
+    inputs = (u, delta, A, B, C, D, z, delta_bias)
+    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in inputs)
+    if backend == "native" and not needs_grad:
+        from drivemamba.model import ssm_native
+
+        return ssm_native.selective_scan_native_rows(*inputs, delta_softplus)
+    if backend == "fused_op":
+        from drivemamba.export import fused_scan
+
+        if D is None or z is None or delta_bias is None:
+            raise ValueError("the fused_op backend needs D, z and delta_bias")
+        return fused_scan.selective_scan_rows_op(*inputs, delta_softplus)
+    u, delta, B, C, z = map(channels_first, (u, delta, B, C, z))
+    return selective_scan(u, delta, A, B, C, D, z, delta_bias, delta_softplus, backend).transpose(1, 2)

@@ -11,6 +11,11 @@ Everything of the scan runs in C, the bias, the softplus, D and the silu(z) gate
 torch these elementwise passes cost as much as the recurrence itself); python only transposes
 B and C to [batch, L, N] and pads N to a multiple of 8. ``_NativeScan`` is the autograd
 Function; its backward is the C backward kernel.
+
+``selective_scan_native_rows`` (forward only) takes the model's [batch, L, d] token rows in
+any strides: blocks of 8 adjacent channels run one channel to a vector lane, reading and writing
+each step's 8 values in place; other strides are gathered into per-channel rows. In the model
+this saves the copies to and from mamba's layout (nano, torch eager: ~5% of a frame).
 """
 
 from __future__ import annotations
@@ -98,6 +103,10 @@ def _library() -> ctypes.CDLL | str:
     p, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
     lib.drivemamba_scan_fwd.argtypes = [p] * 8 + [i32] + [p] * 2 + [i64] * 4 + [i32]
     lib.drivemamba_scan_fwd.restype = i32
+    strides = ctypes.POINTER(i64)
+    lib.drivemamba_scan_fwd_strided.argtypes = [p, strides, p, strides] + [p] * 5 + [strides, p, i32, p, strides]
+    lib.drivemamba_scan_fwd_strided.argtypes += [i64] * 4 + [i32]
+    lib.drivemamba_scan_fwd_strided.restype = i32
     lib.drivemamba_scan_bwd.argtypes = [p] * 8 + [i32] + [p] * 10 + [i64] * 4 + [i32]
     lib.drivemamba_scan_bwd.restype = i32
     return lib
@@ -201,3 +210,53 @@ def selective_scan_native(
         A, B, C = F.pad(A, (0, pad)), F.pad(B, (0, pad)), F.pad(C, (0, pad))
     out = _NativeScan.apply(f32(u), f32(delta), f32(A), f32(B), f32(C), f32(D), f32(z), f32(delta_bias), delta_softplus)
     return out.to(u.dtype)
+
+
+def _kernel_state_inputs(A: Tensor, B: Tensor, C: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """A [d, N] and B, C [batch, L, N] as the kernel reads them: float32, contiguous, N padded
+    with zeros to a multiple of 8 (a padded state starts at 0, never decays, never receives or
+    gives)."""
+    pad = -A.shape[1] % VECTOR_WIDTH
+    A, B, C = A.float(), B.float(), C.float()
+    if pad:
+        A, B, C = F.pad(A, (0, pad)), F.pad(B, (0, pad)), F.pad(C, (0, pad))
+    return A.contiguous(), B.contiguous(), C.contiguous()
+
+
+def selective_scan_native_rows(
+    u: Tensor,
+    delta: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Tensor | None = None,
+    z: Tensor | None = None,
+    delta_bias: Tensor | None = None,
+    delta_softplus: bool = False,
+) -> Tensor:
+    """``ssm.selective_scan_rows`` on the C kernel, forward only: u, delta, z [batch, L, d] in any
+    strides (read where they lie), B, C [batch, L, N]; returns a contiguous [batch, L, d]."""
+    if u.device.type != "cpu":
+        raise RuntimeError("the native selective scan runs on CPU tensors only")
+    if A.shape[1] > MAX_STATE:
+        raise ValueError(f"the native selective scan supports N <= {MAX_STATE}, got {A.shape[1]}")
+    batch, length, d = u.shape
+    u, delta = u.float(), delta.float()
+    z = None if z is None else z.float()
+    A, B, C = _kernel_state_inputs(A, B, C)
+    D = None if D is None else D.float().contiguous()
+    delta_bias = None if delta_bias is None else delta_bias.float().contiguous()
+    out = torch.empty(batch, length, d)
+
+    def strides(t: Tensor | None):  # (batch, step, channel) strides in floats
+        return None if t is None else (ctypes.c_int64 * 3)(*t.stride())
+
+    with torch.no_grad():
+        status = _lib().drivemamba_scan_fwd_strided(
+            _ptr(u), strides(u), _ptr(delta), strides(delta), *_pointers(A, B, C, D, z), strides(z),
+            _ptr(delta_bias), int(delta_softplus), _ptr(out), strides(out), batch, d, length, A.shape[1],
+            torch.get_num_threads(),
+        )  # fmt: skip
+    if status != 0:
+        raise RuntimeError(f"native selective scan forward failed (status {status})")
+    return out

@@ -46,11 +46,12 @@ def test_backward_direction_reads_the_future():
     changed = hidden.clone()
     changed[:, -1] += 1.0
     assert not torch.allclose(layer(hidden)[:, 0], layer(changed)[:, 0], atol=1e-6)
-    x, z = layer.in_proj(hidden).transpose(1, 2).chunk(2, dim=1)
-    x2, z2 = layer.in_proj(changed).transpose(1, 2).chunk(2, dim=1)
+    x, z = layer.in_proj(hidden).chunk(2, dim=-1)  # [batch, L, d_inner] rows
+    x2, z2 = layer.in_proj(changed).chunk(2, dim=-1)
     forward_only = layer.forward_ssm(x, z, None, "chunked")
     forward_only_changed = layer.forward_ssm(x2, z2, None, "chunked")
-    torch.testing.assert_close(forward_only[..., :-1], forward_only_changed[..., :-1])
+    torch.testing.assert_close(forward_only[:, :-1], forward_only_changed[:, :-1])
+    assert not torch.allclose(forward_only[:, -1], forward_only_changed[:, -1], atol=1e-6)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

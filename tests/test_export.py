@@ -102,14 +102,16 @@ def test_runtime_metadata_and_warmup(test_export):
     assert runtime.warmup(frames=1) > 0
 
 
-def _one_scan_session(softplus: int):
-    """An onnxruntime session over one drivemamba::SelectiveScan node, with the package's library."""
+def _one_scan_session(softplus: int, layout: int | None = None):
+    """An onnxruntime session over one drivemamba::SelectiveScan node, with the package's library
+    (``layout`` None: the attribute left out, as in files written before it existed)."""
     import onnxruntime as ort
     from onnx import TensorProto, helper
 
     from drivemamba.export.fused_scan import DOMAIN, INPUTS, onnxruntime_library
 
-    node = helper.make_node("SelectiveScan", list(INPUTS), ["out"], domain=DOMAIN, delta_softplus=softplus)
+    attributes = {"delta_softplus": softplus} | ({} if layout is None else {"layout": layout})
+    node = helper.make_node("SelectiveScan", list(INPUTS), ["out"], domain=DOMAIN, **attributes)
     inputs = [helper.make_tensor_value_info(name, TensorProto.FLOAT, None) for name in INPUTS]
     graph = helper.make_graph([node], "scan", inputs, [helper.make_tensor_value_info("out", TensorProto.FLOAT, None)])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid(DOMAIN, 1)])
@@ -118,12 +120,13 @@ def _one_scan_session(softplus: int):
     return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
 
 
+@pytest.mark.parametrize("layout", [None, 0, 1], ids=["no-layout", "layout-0", "rows-layout-1"])
 @pytest.mark.parametrize(("batch", "n", "length", "softplus"), [(1, 16, 64, 1), (2, 5, 37, 0), (3, 9, 1, 1)])
-def test_the_onnxruntime_scan_kernel_matches_the_reference(batch, n, length, softplus):
+def test_the_onnxruntime_scan_kernel_matches_the_reference(batch, n, length, softplus, layout):
     from drivemamba.model.ssm import selective_scan
 
     g = torch.Generator().manual_seed(batch * 100 + n)
-    d = 6
+    d = 11  # with the rows layout: one block of 8 channels and a partial one
     feeds = {
         "u": torch.randn(batch, d, length, generator=g),
         "delta": torch.rand(batch, d, length, generator=g) * 2 - (1 if softplus else 0),
@@ -134,10 +137,12 @@ def test_the_onnxruntime_scan_kernel_matches_the_reference(batch, n, length, sof
         "z": torch.randn(batch, d, length, generator=g),
         "delta_bias": torch.randn(d, generator=g) * 0.1,
     }
-    session = _one_scan_session(softplus)
-    (out,) = session.run(None, {k: v.numpy() for k, v in feeds.items()})
+    session = _one_scan_session(softplus, layout)
+    rows = {k: v.transpose(1, 2).contiguous() if v.dim() == 3 else v for k, v in feeds.items()}
+    (out,) = session.run(None, {k: v.numpy() for k, v in (rows if layout == 1 else feeds).items()})
     expected = selective_scan(**feeds, delta_softplus=bool(softplus), backend="reference")
-    torch.testing.assert_close(torch.from_numpy(out), expected, rtol=6e-4, atol=2e-3)
+    got = torch.from_numpy(out).transpose(1, 2) if layout == 1 else torch.from_numpy(out)
+    torch.testing.assert_close(got, expected, rtol=6e-4, atol=2e-3)
 
 
 def test_the_onnxruntime_scan_kernel_refuses_mismatched_shapes():
@@ -160,3 +165,9 @@ def test_the_onnxruntime_scan_kernel_refuses_mismatched_shapes():
     feeds["A"] = np.zeros((4, 8, 1), np.float32)  # rank 3
     with pytest.raises(ort.capi.onnxruntime_pybind11_state.InvalidArgument, match="wrong rank"):
         session.run(None, feeds)
+    feeds["A"] = np.zeros((4, 8), np.float32)
+    session.run(None, feeds)  # mamba's layout fits; the rows layout reads B as [batch, L, N]
+    with pytest.raises(ort.capi.onnxruntime_pybind11_state.InvalidArgument, match="shapes do not match"):
+        _one_scan_session(0, layout=1).run(None, feeds)
+    with pytest.raises(Exception, match="layout must be 0 or 1"):
+        _one_scan_session(0, layout=2)

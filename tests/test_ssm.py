@@ -139,6 +139,55 @@ def test_unknown_backend_and_bad_shapes_are_refused():
         selective_scan(**dict(inputs, D=torch.ones(5)))
 
 
+def as_rows(inputs):
+    """The same inputs in selective_scan_rows's layout, as views of a layer's buffers: u and z
+    the two halves of one [batch, L, 2d] tensor (as in_proj's output is chunked), B and C slices
+    of one [batch, L, 2N + 3] tensor (as x_proj's), delta a transposed view."""
+    rows = dict(inputs)
+    if "z" in inputs:
+        xz = torch.cat([inputs["u"], inputs["z"]], dim=1).transpose(1, 2).contiguous()
+        rows["u"], rows["z"] = xz.chunk(2, dim=-1)
+    else:
+        rows["u"] = inputs["u"].transpose(1, 2)
+    x_dbl = torch.cat([torch.zeros_like(inputs["B"][:, :3]), inputs["B"], inputs["C"]], dim=1).transpose(1, 2)
+    rows["B"], rows["C"] = x_dbl.contiguous()[..., 3:].chunk(2, dim=-1)
+    rows["delta"] = inputs["delta"].transpose(1, 2)
+    return rows
+
+
+@pytest.mark.parametrize("backend", [*FAST_BACKENDS, "reference"])
+@pytest.mark.parametrize("length", [1, 7, 300])
+@pytest.mark.parametrize("n", [16, 5])
+@pytest.mark.parametrize("with_options", [False, True], ids=["bare", "D-z-bias-softplus"])
+def test_rows_layout_matches_reference(backend, length, n, with_options):
+    """selective_scan_rows on strided views ([batch, L, d]; d = 13 leaves a partial block of 8
+    channels) gives the reference's values, transposed."""
+    inputs = make_inputs(3, 13, length, n, seed=length + n, with_options=with_options)
+    expected = selective_scan_reference(**inputs, delta_softplus=with_options)
+    with torch.no_grad():
+        got = ssm.selective_scan_rows(**as_rows(inputs), delta_softplus=with_options, backend=backend)
+    assert got.shape == (3, length, 13)
+    torch.testing.assert_close(got.transpose(1, 2), expected, rtol=RTOL, atol=ATOL)
+
+
+def test_rows_layout_keeps_gradients_and_refuses_bad_shapes():
+    """Under autograd the rows form runs the differentiable path; wrong shapes are named in the
+    rows layout."""
+    inputs = make_inputs(2, 4, 20, 16, seed=3, delta_range=(1e-3, 2.0))
+    leaves = {k: v.clone().requires_grad_() for k, v in inputs.items()}
+    out = ssm.selective_scan_rows(**as_rows(leaves), delta_softplus=True, backend=FAST_BACKENDS[-1])
+    out.sum().backward()
+    expected = {k: v.clone().requires_grad_() for k, v in inputs.items()}
+    selective_scan_reference(**expected, delta_softplus=True).sum().backward()
+    for name in inputs:
+        torch.testing.assert_close(leaves[name].grad, expected[name].grad, rtol=RTOL, atol=ATOL, msg=name)
+    rows = as_rows(inputs)
+    with pytest.raises(ValueError, match=r"B must be \[batch, L, N\]"):
+        ssm.selective_scan_rows(**dict(rows, B=rows["B"][:, :, :8]))
+    with pytest.raises(ValueError, match=r"u and delta must be \[batch, L, d\]"):
+        ssm.selective_scan_rows(**dict(rows, delta=rows["delta"][:, :5]))
+
+
 def test_cuda_backend_needs_mamba_ssm_and_a_gpu():
     inputs = make_inputs(1, 4, 10, 16, seed=0)
     if "cuda" in available_backends():

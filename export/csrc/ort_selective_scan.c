@@ -3,9 +3,10 @@
  * onnxruntime loads this library (SessionOptions.register_custom_ops_library) and calls its
  * RegisterCustomOps, which adds the operator's domain to the session options. The kernel reads
  * the node's eight inputs in place (u, delta, z [batch, d, L]; A [d, N]; B, C [batch, N, L];
- * D, delta_bias [d]; attribute delta_softplus), lays B and C out as [batch, L, N] with N padded to
- * a multiple of 8 (the layout of ../../model/csrc/selective_scan.c, linked into the same library),
- * and writes the output straight into onnxruntime's buffer: no copy through Python.
+ * D, delta_bias [d]; attribute delta_softplus; with attribute layout = 1, u, delta, z and the
+ * output are [batch, L, d] and B, C [batch, L, N]), lays B and C out as [batch, L, N] with N padded
+ * to a multiple of 8 where they are not already (the layout of ../../model/csrc/selective_scan.c,
+ * linked into the same library), and writes the output straight into onnxruntime's buffer.
  *
  * The ABI is declared here, not included: onnxruntime's Python wheel ships no C headers. Only
  * what this file uses is declared, at the positions onnxruntime's C API fixes for good (its
@@ -108,6 +109,7 @@ void drivemamba_ort_set_threads(int threads) { scan_threads = threads > 0 ? thre
 typedef struct {
     const OrtApi *api;
     int softplus;
+    int64_t layout; /* 0: mamba's [batch, d, L] (the default); 1: [batch, L, d] rows */
 } kernel;
 
 /* Evaluate a call returning OrtStatus*; on an error, return it from the enclosing function. */
@@ -151,12 +153,14 @@ static OrtStatus *compute(void *op_kernel, OrtKernelContext *context) {
     TRY(KernelContext_GetInputCount(api)(context, &count));
     if (count != INPUTS) return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan takes 8 inputs");
     for (size_t i = 0; i < INPUTS; ++i) TRY(tensor(api, context, i, ranks[i], &in[i], dims[i]));
-    const int64_t batch = dims[0][0], d = dims[0][1], L = dims[0][2], N = dims[2][1];
+    /* layout 0: u [batch, d, L], B [batch, N, L]; layout 1: u [batch, L, d], B [batch, L, N] */
+    const int rows = k->layout == 1;
+    const int64_t batch = dims[0][0], d = dims[0][rows ? 2 : 1], L = dims[0][rows ? 1 : 2], N = dims[2][1];
     int fits = dims[2][0] == d && dims[5][0] == d && dims[7][0] == d && N > 0 && N <= MAX_STATE;
     for (int i = 1; i < INPUTS; i += 5) /* delta (1), z (6): like u */
-        fits = fits && dims[i][0] == batch && dims[i][1] == d && dims[i][2] == L;
-    for (int i = 3; i <= 4; ++i) /* B, C: [batch, N, L] */
-        fits = fits && dims[i][0] == batch && dims[i][1] == N && dims[i][2] == L;
+        fits = fits && dims[i][0] == dims[0][0] && dims[i][1] == dims[0][1] && dims[i][2] == dims[0][2];
+    for (int i = 3; i <= 4; ++i) /* B, C */
+        fits = fits && dims[i][0] == batch && dims[i][1] == (rows ? L : N) && dims[i][2] == (rows ? N : L);
     if (!fits) return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan: input shapes do not match (see the schema)");
 
     OrtValue *output = NULL;
@@ -166,21 +170,35 @@ static OrtStatus *compute(void *op_kernel, OrtKernelContext *context) {
     if (batch * d * L == 0) return NULL;
 
     /* A [d, Np] and B, C [batch, L, Np], N padded with zeros: a padded state never decays
-     * (A = 0), never receives (B = 0) and is never read (C = 0). */
+     * (A = 0), never receives (B = 0) and is never read (C = 0). In the rows layout with N a
+     * multiple of 8, B and C are read in place. */
     const int64_t Np = (N + VW - 1) / VW * VW;
-    float *A = calloc((size_t)(d * Np + 2 * batch * L * Np), sizeof(float));
+    const int copy_bc = !rows || Np != N;
+    float *A = calloc((size_t)(d * Np + (copy_bc ? 2 * batch * L * Np : 0)), sizeof(float));
     if (!A) return error(api, ORT_FAIL, "SelectiveScan: out of memory");
-    float *B = A + d * Np, *C = B + batch * L * Np;
     for (int64_t c = 0; c < d; ++c) memcpy(A + c * Np, in[2] + c * N, sizeof(float) * (size_t)N);
-    for (int64_t b = 0; b < batch; ++b)
-        for (int64_t n = 0; n < N; ++n)
-            for (int64_t t = 0; t < L; ++t) {
-                B[(b * L + t) * Np + n] = in[3][(b * N + n) * L + t];
-                C[(b * L + t) * Np + n] = in[4][(b * N + n) * L + t];
-            }
+    const float *B = in[3], *C = in[4];
+    if (copy_bc) {
+        float *Bp = A + d * Np, *Cp = Bp + batch * L * Np;
+        for (int64_t b = 0; b < batch; ++b)
+            for (int64_t n = 0; n < N; ++n)
+                for (int64_t t = 0; t < L; ++t) {
+                    const int64_t from = rows ? (b * L + t) * N + n : (b * N + n) * L + t;
+                    Bp[(b * L + t) * Np + n] = in[3][from];
+                    Cp[(b * L + t) * Np + n] = in[4][from];
+                }
+        B = Bp, C = Cp;
+    }
     const int threads = scan_threads ? scan_threads : omp_get_max_threads();
-    const int failed = drivemamba_scan_fwd(in[0], in[1], A, B, C, in[5], in[6], in[7], k->softplus, out, NULL,
-                                           batch, d, L, Np, threads);
+    int failed;
+    if (rows) {
+        const int64_t strides[3] = {L * d, d, 1}; /* (batch, step, channel) of every [batch, L, d] */
+        failed = drivemamba_scan_fwd_strided(in[0], strides, in[1], strides, A, B, C, in[5], in[6], strides, in[7],
+                                             k->softplus, out, strides, batch, d, L, Np, threads);
+    } else {
+        failed = drivemamba_scan_fwd(in[0], in[1], A, B, C, in[5], in[6], in[7], k->softplus, out, NULL, batch, d,
+                                     L, Np, threads);
+    }
     free(A);
     return failed ? error(api, ORT_FAIL, "SelectiveScan: the scan kernel failed") : NULL;
 }
@@ -192,10 +210,15 @@ static OrtStatus *create_kernel(const OrtCustomOp *op, const OrtApi *api, const 
     int64_t softplus = 0;
     OrtStatus *status = KernelInfoGetAttribute_int64(api)(info, "delta_softplus", &softplus);
     if (status) ReleaseStatus(api)(status); /* absent: no softplus, the schema's default */
+    int64_t layout = 0;
+    status = KernelInfoGetAttribute_int64(api)(info, "layout", &layout);
+    if (status) ReleaseStatus(api)(status); /* absent: mamba's layout, as files before the attribute */
+    if (layout != 0 && layout != 1) return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan: layout must be 0 or 1");
     kernel *k = malloc(sizeof(kernel));
     if (!k) return error(api, ORT_FAIL, "SelectiveScan: out of memory");
     k->api = api;
     k->softplus = softplus != 0;
+    k->layout = layout;
     *out = k;
     return NULL;
 }

@@ -255,6 +255,197 @@ int drivemamba_scan_fwd(const float *u, const float *delta, const float *A, cons
     return failed ? 2 : 0;
 }
 
+/* Transpose 8 vectors in place: r[i][k] becomes r[k][i] (unpack, shuffle, swap of halves). */
+static inline void transpose8(vf *r) {
+    _Static_assert(VW == 8, "transpose8 is written for 8 lanes");
+#define LO(x, y) __builtin_shufflevector(x, y, 0, 8, 1, 9, 4, 12, 5, 13)
+#define HI(x, y) __builtin_shufflevector(x, y, 2, 10, 3, 11, 6, 14, 7, 15)
+#define EVEN(x, y) __builtin_shufflevector(x, y, 0, 1, 8, 9, 4, 5, 12, 13)
+#define ODD(x, y) __builtin_shufflevector(x, y, 2, 3, 10, 11, 6, 7, 14, 15)
+#define LOW_HALVES(x, y) __builtin_shufflevector(x, y, 0, 1, 2, 3, 8, 9, 10, 11)
+#define HIGH_HALVES(x, y) __builtin_shufflevector(x, y, 4, 5, 6, 7, 12, 13, 14, 15)
+    const vf t0 = LO(r[0], r[1]), t1 = HI(r[0], r[1]), t2 = LO(r[2], r[3]), t3 = HI(r[2], r[3]);
+    const vf t4 = LO(r[4], r[5]), t5 = HI(r[4], r[5]), t6 = LO(r[6], r[7]), t7 = HI(r[6], r[7]);
+    const vf s0 = EVEN(t0, t2), s1 = ODD(t0, t2), s2 = EVEN(t1, t3), s3 = ODD(t1, t3);
+    const vf s4 = EVEN(t4, t6), s5 = ODD(t4, t6), s6 = EVEN(t5, t7), s7 = ODD(t5, t7);
+    r[0] = LOW_HALVES(s0, s4), r[1] = LOW_HALVES(s1, s5), r[2] = LOW_HALVES(s2, s6), r[3] = LOW_HALVES(s3, s7);
+    r[4] = HIGH_HALVES(s0, s4), r[5] = HIGH_HALVES(s1, s5), r[6] = HIGH_HALVES(s2, s6), r[7] = HIGH_HALVES(s3, s7);
+#undef LO
+#undef HI
+#undef EVEN
+#undef ODD
+#undef LOW_HALVES
+#undef HIGH_HALVES
+}
+
+/* Between a block of channels of a strided tensor (element (t, c0 + k) at x[t * st + k * sc]) and
+ * contiguous per-channel rows (row[k * L + t]): gather (to_rows) or scatter. Where the block's
+ * 8 channels of a step are adjacent (sc = 1, the rows layout), 8 steps at a time through a
+ * register transpose; otherwise element by element. */
+static void block_rows(float *x, int64_t st, int64_t sc, int64_t width, int64_t L, float *row, int to_rows) {
+    int64_t t = 0;
+    if (sc == 1 && width == VW) {
+        for (; t + VW <= L; t += VW) {
+            vf r[VW];
+            for (int i = 0; i < VW; ++i) r[i] = to_rows ? load(x + (t + i) * st) : load(row + i * L + t);
+            transpose8(r);
+            for (int i = 0; i < VW; ++i) to_rows ? store(row + i * L + t, r[i]) : store(x + (t + i) * st, r[i]);
+        }
+    }
+    for (; t < L; ++t)
+        for (int64_t k = 0; k < width; ++k) {
+            if (to_rows)
+                row[k * L + t] = x[t * st + k * sc];
+            else
+                x[t * st + k * sc] = row[k * L + t];
+        }
+}
+
+/* The forward of 8 adjacent channels of one batch row in the rows layout, one channel to a
+ * vector lane: u, delta, z, out point at step 0 of the block's first channel, the block's 8
+ * values of step t lie at t * s (s: that tensor's step stride) and are read and written as one
+ * vector, so nothing is transposed and the 8 outputs of a step need no horizontal sum. The
+ * state is N vectors (state n of the 8 channels); B and C ([L, N], this batch row's) are
+ * broadcast. In chunks of ROWS_CHUNK steps: dt and dt * u of the chunk, the recurrence, then D and
+ * the gate, each a loop of independent vectors. A: [d, N] at the block's first channel. */
+#define ROWS_CHUNK 64
+static inline __attribute__((always_inline)) void block_fwd_lanes(
+    const float *restrict u, int64_t su, const float *restrict delta, int64_t sdelta, const float *restrict z,
+    int64_t sz, float *restrict out, int64_t sout, const float *restrict A, const float *restrict B,
+    const float *restrict C, int64_t N, vf bias, vf D, int softplus, int64_t L) {
+    vf x[MAX_STATE], a[MAX_STATE];
+    float a_max = 0.0f;
+    for (int64_t n = 0; n < N; ++n) {
+        for (int k = 0; k < VW; ++k) {
+            a[n][k] = A[k * N + n] * LOG2E;
+            a_max = a[n][k] > a_max ? a[n][k] : (-a[n][k] > a_max ? -a[n][k] : a_max);
+        }
+        x[n] = splat(0.0f);
+    }
+    vf dt[ROWS_CHUNK], du[ROWS_CHUNK], y[ROWS_CHUNK];
+    for (int64_t t0 = 0; t0 < L; t0 += ROWS_CHUNK) {
+        const int len = L - t0 < ROWS_CHUNK ? (int)(L - t0) : ROWS_CHUNK;
+        vf dt_max = splat(0.0f);
+        for (int i = 0; i < len; ++i) {
+            const vf v = load(delta + (t0 + i) * sdelta) + bias;
+            dt[i] = softplus ? vsoftplus(v) : v;
+            du[i] = dt[i] * load(u + (t0 + i) * su);
+            dt_max = vmax(dt_max, vmax(dt[i], -dt[i]));
+        }
+        const vi ok = dt_max * a_max <= splat(125.0f); /* false for NaN */
+        int clamp = 0;
+        for (int k = 0; k < VW; ++k) clamp |= !ok[k];
+        for (int i = 0; i < len; ++i) {
+            const float *Bt = B + (t0 + i) * N, *Ct = C + (t0 + i) * N;
+            vf yt = splat(0.0f);
+            if (clamp) {
+                for (int64_t n = 0; n < N; ++n) {
+                    x[n] = vexp2(a[n] * dt[i]) * x[n] + du[i] * Bt[n];
+                    yt += x[n] * Ct[n];
+                }
+            } else {
+                for (int64_t n = 0; n < N; ++n) {
+                    x[n] = vexp2_in_range(a[n] * dt[i]) * x[n] + du[i] * Bt[n];
+                    yt += x[n] * Ct[n];
+                }
+            }
+            y[i] = yt;
+        }
+        for (int i = 0; i < len; ++i) {
+            vf yt = y[i] + D * load(u + (t0 + i) * su);
+            if (z) {
+                const vf zt = load(z + (t0 + i) * sz);
+                yt *= zt * vsigmoid(zt);
+            }
+            store(out + (t0 + i) * sout, yt);
+        }
+    }
+}
+
+/* The forward on strided u, delta, z and out: element (b, t, c) of each lies at
+ * base + b * s[0] + t * s[1] + c * s[2] (s: that tensor's strides, in floats), so that the
+ * [batch, L, d] rows of a token sequence (or any view) are read and written where they are; A,
+ * B, C, D, bias as for drivemamba_scan_fwd. The threads take blocks of 8 channels of one batch
+ * row. A tensor whose steps are adjacent (s[1] = 1) is used in place; the others are gathered
+ * into contiguous per-channel rows (and the output scattered back) by register transposes. z and
+ * sz may be NULL. */
+int drivemamba_scan_fwd_strided(const float *u, const int64_t *su, const float *delta, const int64_t *sdelta,
+                                const float *A, const float *B, const float *C, const float *D, const float *z,
+                                const int64_t *sz, const float *bias, int softplus, float *out,
+                                const int64_t *sout, int64_t batch, int64_t d, int64_t L, int64_t N,
+                                int n_threads) {
+    if (N > MAX_STATE || N % VW != 0) return 1;
+    const int V = (int)(N / VW);
+    const int64_t blocks = (d + VW - 1) / VW;
+    int failed = 0;
+#pragma omp parallel num_threads(n_threads)
+    {
+        const unsigned int csr = enter_ftz();
+        /* a block's gathered u, delta, z and its outputs (VW rows of L each), and one dt row */
+        const size_t row = (size_t)(L > 0 ? L : 1);
+        float *scratch = malloc(sizeof(float) * row * (4 * VW + 1));
+        if (!scratch) {
+#pragma omp atomic write
+            failed = 1;
+        }
+#pragma omp for schedule(static)
+        for (int64_t bk = 0; bk < batch * blocks; ++bk) {
+            if (!scratch) continue;
+            const int64_t b = bk / blocks, c0 = bk % blocks * VW, width = d - c0 < VW ? d - c0 : VW;
+            if (width == VW && su[2] == 1 && sdelta[2] == 1 && (!z || sz[2] == 1) && sout[2] == 1) {
+                /* the rows layout: the block's channels are a step's adjacent floats */
+                vf bias8 = splat(0.0f), D8 = splat(0.0f);
+                for (int k = 0; k < VW; ++k) {
+                    if (bias) bias8[k] = bias[c0 + k];
+                    if (D) D8[k] = D[c0 + k];
+                }
+                const float *zb = z ? z + b * sz[0] + c0 : NULL;
+                const int64_t zs = z ? sz[1] : 0, bo = b * L * N;
+                if (N == 16) /* constant N for the common shape, so that its loops unroll */
+                    block_fwd_lanes(u + b * su[0] + c0, su[1], delta + b * sdelta[0] + c0, sdelta[1], zb, zs,
+                                    out + b * sout[0] + c0, sout[1], A + c0 * N, B + bo, C + bo, 16, bias8, D8,
+                                    softplus, L);
+                else
+                    block_fwd_lanes(u + b * su[0] + c0, su[1], delta + b * sdelta[0] + c0, sdelta[1], zb, zs,
+                                    out + b * sout[0] + c0, sout[1], A + c0 * N, B + bo, C + bo, N, bias8, D8,
+                                    softplus, L);
+                continue;
+            }
+            float *u8 = scratch, *delta8 = u8 + VW * row, *z8 = delta8 + VW * row, *out8 = z8 + VW * row;
+            float *dt = out8 + VW * row;
+            /* where (b, c0)'s channel rows start, and their stride: in place, or in the block */
+#define ROWS(x, s, buf, rs)                                                                             \
+    const float *x##_rows = x && s[1] != 1 ? buf : x ? x + b * s[0] + c0 * s[2] : NULL;                  \
+    const int64_t rs = x && s[1] != 1 ? L : x ? s[2] : 0;                                                \
+    if (x && s[1] != 1) block_rows((float *)(x + b * s[0] + c0 * s[2]), s[1], s[2], width, L, buf, 1);
+            ROWS(u, su, u8, u_rs)
+            ROWS(delta, sdelta, delta8, delta_rs)
+            ROWS(z, sz, z8, z_rs)
+#undef ROWS
+            float *out_base = out + b * sout[0] + c0 * sout[2];
+            const int in_place = sout[1] == 1;
+            for (int64_t k = 0; k < width; ++k) {
+                const int64_t c = c0 + k, bo = b * L * N;
+                const options opt = {bias, D, z ? z_rows + k * z_rs : NULL, softplus, c};
+                channel_dt(delta_rows + k * delta_rs, &opt, L, dt, NULL);
+                const int clamp = needs_clamp(A + c * N, N, dt, L);
+                const float *uk = u_rows + k * u_rs;
+                float *o = in_place ? out_base + k * sout[2] : out8 + k * L;
+                if (V == 2 && !clamp)
+                    channel_fwd(uk, dt, A + c * N, B + bo, C + bo, &opt, o, NULL, L, 2, 0);
+                else if (V == 2)
+                    channel_fwd(uk, dt, A + c * N, B + bo, C + bo, &opt, o, NULL, L, 2, 1);
+                else
+                    channel_fwd(uk, dt, A + c * N, B + bo, C + bo, &opt, o, NULL, L, V, 1);
+            }
+            if (!in_place) block_rows(out_base, sout[1], sout[2], width, L, out8, 0);
+        }
+        free(scratch);
+        leave_ftz(csr);
+    }
+    return failed ? 2 : 0;
+}
+
 /* Per-thread scratch of the backward pass. */
 typedef struct {
     float *dt, *slope, *g;  /* [L]: dt, d(dt)/d(delta), dLoss/d(y before D and the gate) */

@@ -13,6 +13,12 @@ int drivemamba_scan_fwd(const float *u, const float *delta, const float *A, cons
                         const float *D, const float *z, const float *bias, int softplus, float *out,
                         float *ypre, int64_t batch, int64_t d, int64_t L, int64_t N, int n_threads);
 
+int drivemamba_scan_fwd_strided(const float *u, const int64_t *su, const float *delta, const int64_t *sdelta,
+                                const float *A, const float *B, const float *C, const float *D, const float *z,
+                                const int64_t *sz, const float *bias, int softplus, float *out,
+                                const int64_t *sout, int64_t batch, int64_t d, int64_t L, int64_t N,
+                                int n_threads);
+
 int drivemamba_scan_bwd(const float *u, const float *delta, const float *A, const float *B, const float *C,
                         const float *D, const float *z, const float *bias, int softplus, const float *ypre,
                         const float *g_out, float *du, float *ddelta, float *dA, float *dB_parts,
