@@ -8,10 +8,13 @@ few hundred plain operators of the chunked form. Stock onnxruntime cannot run su
 ``OnnxRuntime`` loads this package's custom-operator library into the session
 (``csrc/ort_selective_scan.c``, built with the native scan kernel ``model/csrc/selective_scan.c``
 on first use, like the ``native`` backend), whose kernel reads the node's inputs and writes its
-output in onnxruntime's own buffers. The plain export (``scan="plain"``, the default) stays the
-portable file; the benchmark measures both.
+output in onnxruntime's own buffers. The same export makes each direction's causal convolution
+and SiLU one node, ``drivemamba::CausalConv1dSiLU``, on the same rows (in onnxruntime a grouped
+Conv with a Transpose either side cost ~1.3 ms a direction for nano). The plain export
+(``scan="plain"``, the default) stays the portable file; the benchmark measures both.
 
-Pieces: torch custom operators ``drivemamba::selective_scan`` and ``drivemamba::selective_scan_rows``
+Pieces: torch custom operators ``drivemamba::selective_scan``, ``drivemamba::selective_scan_rows``
+and ``drivemamba::causal_conv1d_silu``
 (the model calls them when its scan backend is ``"fused_op"``, as export sets it), their
 translation to the ONNX node for torch.onnx's exporter, and the onnxruntime library.
 """
@@ -64,7 +67,45 @@ def _(u, delta, A, B, C, D, z, delta_bias, delta_softplus):
     return torch.empty(u.shape, dtype=u.dtype, device=u.device)
 
 
+@torch.library.custom_op("drivemamba::causal_conv1d_silu", mutates_args=())
+def causal_conv1d_silu_op(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    """A B-Mamba direction's causal depthwise convolution and SiLU on [B, L, d] rows as one opaque
+    operator (forward only): the node ``drivemamba::CausalConv1dSiLU``."""
+    from drivemamba.model.ssm_native import causal_conv1d_silu_rows
+
+    with torch.no_grad():
+        return causal_conv1d_silu_rows(x, weight, bias)
+
+
+@causal_conv1d_silu_op.register_fake
+def _(x, weight, bias):
+    return torch.empty(x.shape, dtype=x.dtype, device=x.device)
+
+
 INPUTS = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
+CONV_OP_TYPE = "CausalConv1dSiLU"
+
+
+@functools.cache
+def register_conv_schema():
+    """Declare the convolution node to onnx, once per process."""
+    from onnx import defs
+
+    try:
+        return defs.get_schema(CONV_OP_TYPE, 1, DOMAIN)
+    except defs.SchemaError:
+        pass
+    schema = defs.OpSchema(
+        CONV_OP_TYPE,
+        DOMAIN,
+        1,
+        doc="silu(causal depthwise conv1d): x [B, L, d], weight [d, 1, K], bias [d] -> [B, L, d]",
+        inputs=[defs.OpSchema.FormalParameter(name, "T") for name in ("x", "weight", "bias")],
+        outputs=[defs.OpSchema.FormalParameter("out", "T")],
+        type_constraints=[("T", ["tensor(float)"], "float32 tensors")],
+    )
+    defs.register_schema(schema)
+    return schema
 
 
 @functools.cache
@@ -108,9 +149,17 @@ def onnx_translation_table() -> dict:
     def translate_rows(u, delta, A, B, C, D, z, delta_bias, delta_softplus: bool = False):
         return scan_node(u, delta, A, B, C, D, z, delta_bias, delta_softplus=int(delta_softplus), layout=1)
 
+    conv_node = onnxscript.values.Op(
+        onnxscript.values.Opset(domain=DOMAIN, version=1), CONV_OP_TYPE, register_conv_schema()
+    )
+
+    def translate_conv(x, weight, bias):
+        return conv_node(x, weight, bias)
+
     return {
         torch.ops.drivemamba.selective_scan.default: translate,
         torch.ops.drivemamba.selective_scan_rows.default: translate_rows,
+        torch.ops.drivemamba.causal_conv1d_silu.default: translate_conv,
     }
 
 

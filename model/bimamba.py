@@ -28,10 +28,31 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from drivemamba.model import ssm
 from drivemamba.model.ssm import selective_scan_rows
 
 # delta of an invalid token: softplus(-100 + bias) underflows to 0 for any bias below ~10.
 INVALID_DELTA = 100.0
+
+
+def causal_conv1d_silu(x: Tensor, conv: nn.Conv1d, backend: str) -> Tensor:
+    """silu(conv(x)) over [batch, L, d] rows, causal: the first L outputs of the left-padded
+    depthwise convolution, as Mamba's. Where the scan runs natively (and no gradient is needed)
+    one C kernel does it on the rows in place (nano: ~20x less time than Conv1d on the transposed
+    rows, the transposes and the SiLU); exported with the fused scan it is one node; otherwise
+    torch's Conv1d, as in training."""
+    if backend == "auto":
+        backend = ssm._auto_backend(x)
+    if backend == "fused_op":
+        from drivemamba.export import fused_scan
+
+        return fused_scan.causal_conv1d_silu_op(x, conv.weight, conv.bias)
+    needs_grad = torch.is_grad_enabled() and (x.requires_grad or conv.weight.requires_grad)
+    if backend == "native" and not needs_grad:
+        from drivemamba.model import ssm_native
+
+        return ssm_native.causal_conv1d_silu_rows(x, conv.weight, conv.bias)
+    return F.silu(conv(x.transpose(1, 2))[..., : x.shape[1]]).transpose(1, 2)
 
 
 class _Direction(nn.Module):
@@ -74,10 +95,9 @@ class _Direction(nn.Module):
         """x, z: [batch, L, d_inner] (views of in_proj's output); valid: [batch, L] bool or None.
         Returns [batch, L, d_inner]. Only the convolution runs channels-first; the scan takes the
         token rows as they are (``selective_scan_rows``)."""
-        length = x.shape[1]
         if valid is not None:
             x = x * valid[..., None].to(x.dtype)
-        x = F.silu(self.conv1d(x.transpose(1, 2))[..., :length]).transpose(1, 2)  # [batch, L, d_inner]
+        x = causal_conv1d_silu(x, self.conv1d, backend)  # [batch, L, d_inner]
         x_dbl = self.x_proj(x)  # [batch, L, dt_rank + 2N]
         dt, B, C = torch.split(x_dbl, [self.dt_rank, self.d_state, self.d_state], dim=-1)
         delta = F.linear(dt, self.dt_proj.weight)  # [batch, L, d_inner]; bias in the scan

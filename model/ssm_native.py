@@ -107,6 +107,8 @@ def _library() -> ctypes.CDLL | str:
     lib.drivemamba_scan_fwd_strided.argtypes = [p, strides, p, strides] + [p] * 5 + [strides, p, i32, p, strides]
     lib.drivemamba_scan_fwd_strided.argtypes += [i64] * 4 + [i32]
     lib.drivemamba_scan_fwd_strided.restype = i32
+    lib.drivemamba_causal_conv1d_silu.argtypes = [p, strides, p, p, p] + [i64] * 4 + [i32]
+    lib.drivemamba_causal_conv1d_silu.restype = i32
     lib.drivemamba_scan_bwd.argtypes = [p] * 8 + [i32] + [p] * 10 + [i64] * 4 + [i32]
     lib.drivemamba_scan_bwd.restype = i32
     return lib
@@ -259,4 +261,27 @@ def selective_scan_native_rows(
         )  # fmt: skip
     if status != 0:
         raise RuntimeError(f"native selective scan forward failed (status {status})")
+    return out
+
+
+def causal_conv1d_silu_rows(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """silu(causal depthwise conv1d) on [batch, L, d] rows in any strides, forward only: what
+    ``F.silu(nn.Conv1d(d, d, K, groups=d, padding=K - 1)(x.transpose(1, 2))[..., :L])`` gives,
+    transposed, without the transposes. weight: [d, 1, K]; returns a contiguous [batch, L, d]."""
+    if x.device.type != "cpu":
+        raise RuntimeError("the native convolution runs on CPU tensors only")
+    batch, length, d = x.shape
+    if weight.shape[0] != d or weight.shape[1] != 1:
+        raise ValueError(f"weight must be [d={d}, 1, K], got {tuple(weight.shape)}")
+    x = x.float()
+    w = weight.detach().float().reshape(d, -1).contiguous()
+    b = None if bias is None else bias.detach().float().contiguous()
+    out = torch.empty(batch, length, d)
+    with torch.no_grad():
+        status = _lib().drivemamba_causal_conv1d_silu(
+            _ptr(x), (ctypes.c_int64 * 3)(*x.stride()), _ptr(w), _ptr(b), _ptr(out), batch, length, d, w.shape[1],
+            torch.get_num_threads(),
+        )  # fmt: skip
+    if status != 0:
+        raise RuntimeError(f"native causal convolution failed (status {status})")
     return out

@@ -85,6 +85,11 @@ def test_the_fused_scan_is_one_node_per_scan_and_agrees_with_torch(test_export_f
     layers = sum(x for x in (cfg.use_vcl, cfg.use_ltf, cfg.use_trm))
     assert len(scans) == 2 * layers * cfg.num_layers  # two directions per B-Mamba layer
     assert {n.domain for n in scans} == {"drivemamba"}
+    assert {a.i for n in scans for a in n.attribute if a.name == "layout"} == {1}  # the model's rows
+    convs = [n for n in proto.graph.node if n.op_type == "CausalConv1dSiLU"]
+    assert len(convs) == len(scans) and not [
+        n for n in proto.graph.node if n.op_type == "Conv" and n.name.startswith("node_conv1d")
+    ]
     assert read_metadata(path)["drivemamba.scan"] == "fused"
     assert_runtimes_agree(model, path)
 
@@ -143,6 +148,35 @@ def test_the_onnxruntime_scan_kernel_matches_the_reference(batch, n, length, sof
     expected = selective_scan(**feeds, delta_softplus=bool(softplus), backend="reference")
     got = torch.from_numpy(out).transpose(1, 2) if layout == 1 else torch.from_numpy(out)
     torch.testing.assert_close(got, expected, rtol=6e-4, atol=2e-3)
+
+
+def test_the_onnxruntime_convolution_kernel_matches_conv1d():
+    """drivemamba::CausalConv1dSiLU in onnxruntime equals torch's silu(causal Conv1d) on rows,
+    and refuses a weight that does not fit."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    from drivemamba.export.fused_scan import CONV_OP_TYPE, DOMAIN, onnxruntime_library
+
+    names = ("x", "weight", "bias")
+    node = helper.make_node(CONV_OP_TYPE, list(names), ["out"], domain=DOMAIN)
+    inputs = [helper.make_tensor_value_info(name, TensorProto.FLOAT, None) for name in names]
+    graph = helper.make_graph([node], "conv", inputs, [helper.make_tensor_value_info("out", TensorProto.FLOAT, None)])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid(DOMAIN, 1)])
+    options = ort.SessionOptions()
+    options.register_custom_ops_library(onnxruntime_library(1))
+    session = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    torch.manual_seed(0)
+    conv = torch.nn.Conv1d(20, 20, 4, groups=20, padding=3)
+    x = torch.randn(2, 33, 20)
+    feeds = {"x": x.numpy(), "weight": conv.weight.detach().numpy(), "bias": conv.bias.detach().numpy()}
+    (out,) = session.run(None, feeds)
+    with torch.no_grad():
+        expected = torch.nn.functional.silu(conv(x.transpose(1, 2))[..., :33]).transpose(1, 2)
+    torch.testing.assert_close(torch.from_numpy(out), expected, rtol=1e-5, atol=1e-6)
+    feeds["weight"] = np.zeros((19, 1, 4), np.float32)
+    with pytest.raises(ort.capi.onnxruntime_pybind11_state.InvalidArgument, match="weight must be"):
+        session.run(None, feeds)
 
 
 def test_the_onnxruntime_scan_kernel_refuses_mismatched_shapes():

@@ -1,4 +1,5 @@
-/* The fused selective-scan node, drivemamba::SelectiveScan, as an onnxruntime custom operator.
+/* The fused selective-scan node, drivemamba::SelectiveScan, as an onnxruntime custom operator,
+ * and its layer's causal convolution with SiLU, drivemamba::CausalConv1dSiLU (below).
  *
  * onnxruntime loads this library (SessionOptions.register_custom_ops_library) and calls its
  * RegisterCustomOps, which adds the operator's domain to the session options. The kernel reads
@@ -119,7 +120,7 @@ typedef struct {
         if (status_) return status_;      \
     } while (0)
 
-static OrtStatus *error(const OrtApi *api, int code, const char *message) {
+static OrtStatus *error(const OrtApi *api, int code, const char *message) { /* the message is copied */
     return CreateStatus(api)(code, message);
 }
 
@@ -128,7 +129,7 @@ static OrtStatus *tensor(const OrtApi *api, OrtKernelContext *context, size_t i,
                          int64_t *dims) {
     const OrtValue *value = NULL;
     TRY(KernelContext_GetInput(api)(context, i, &value));
-    if (!value) return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan: an input is missing");
+    if (!value) return error(api, ORT_INVALID_ARGUMENT, "drivemamba operator: an input is missing");
     OrtTensorTypeAndShapeInfo *info = NULL;
     TRY(GetTensorTypeAndShape(api)(value, &info));
     int type = ELEMENT_UNDEFINED;
@@ -138,8 +139,8 @@ static OrtStatus *tensor(const OrtApi *api, OrtKernelContext *context, size_t i,
     if (!status && count == rank) status = GetDimensions(api)(info, dims, rank);
     ReleaseTensorTypeAndShapeInfo(api)(info);
     if (status) return status;
-    if (type != ELEMENT_FLOAT) return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan: inputs must be float32");
-    if (count != rank) return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan: an input has the wrong rank");
+    if (type != ELEMENT_FLOAT) return error(api, ORT_INVALID_ARGUMENT, "drivemamba operator: inputs must be float32");
+    if (count != rank) return error(api, ORT_INVALID_ARGUMENT, "drivemamba operator: an input has the wrong rank");
     return GetTensorMutableData(api)((OrtValue *)value, (void **)data);
 }
 
@@ -253,7 +254,67 @@ static const OrtCustomOp selective_scan_op = {
     .KernelComputeV2 = compute,
 };
 
-/* onnxruntime's entry point: add the "drivemamba" domain with SelectiveScan to the options. The
+/* --- drivemamba::CausalConv1dSiLU: x [batch, L, d], weight [d, 1, K], bias [d] -> [batch, L, d] --- */
+
+static OrtStatus *compute_conv(void *op_kernel, OrtKernelContext *context) {
+    const kernel *k = op_kernel;
+    const OrtApi *api = k->api;
+    const float *x, *w, *bias;
+    int64_t xd[3], wd[3], bd[1];
+    size_t count = 0;
+    TRY(KernelContext_GetInputCount(api)(context, &count));
+    if (count != 3) return error(api, ORT_INVALID_ARGUMENT, "CausalConv1dSiLU takes 3 inputs");
+    TRY(tensor(api, context, 0, 3, &x, xd));
+    TRY(tensor(api, context, 1, 3, &w, wd));
+    TRY(tensor(api, context, 2, 1, &bias, bd));
+    const int64_t batch = xd[0], L = xd[1], d = xd[2], K = wd[2];
+    if (wd[0] != d || wd[1] != 1 || bd[0] != d || K < 1 || K > 16)
+        return error(api, ORT_INVALID_ARGUMENT, "CausalConv1dSiLU: weight must be [d, 1, K <= 16], bias [d]");
+    OrtValue *output = NULL;
+    TRY(KernelContext_GetOutput(api)(context, 0, xd, 3, &output));
+    float *out = NULL;
+    TRY(GetTensorMutableData(api)(output, (void **)&out));
+    if (batch * L * d == 0) return NULL;
+    const int64_t strides[3] = {L * d, d, 1};
+    const int threads = scan_threads ? scan_threads : omp_get_max_threads();
+    const int failed = drivemamba_causal_conv1d_silu(x, strides, w, bias, out, batch, L, d, K, threads);
+    return failed ? error(api, ORT_FAIL, "CausalConv1dSiLU: the kernel failed") : NULL;
+}
+
+static OrtStatus *create_conv_kernel(const OrtCustomOp *op, const OrtApi *api, const OrtKernelInfo *info,
+                                     void **out) {
+    (void)op, (void)info;
+    kernel *k = calloc(1, sizeof(kernel));
+    if (!k) return error(api, ORT_FAIL, "CausalConv1dSiLU: out of memory");
+    k->api = api;
+    *out = k;
+    return NULL;
+}
+
+static const char *conv_name(const OrtCustomOp *op) { (void)op; return "CausalConv1dSiLU"; }
+static size_t conv_input_count(const OrtCustomOp *op) { (void)op; return 3; }
+
+static const OrtCustomOp causal_conv_op = {
+    .version = API_VERSION,
+    .GetName = conv_name,
+    .GetExecutionProviderType = op_provider,
+    .GetInputType = float_type,
+    .GetInputTypeCount = conv_input_count,
+    .GetOutputType = float_type,
+    .GetOutputTypeCount = output_count,
+    .KernelDestroy = destroy_kernel,
+    .GetInputCharacteristic = required,
+    .GetOutputCharacteristic = required,
+    .GetInputMemoryType = default_memory,
+    .GetVariadicInputMinArity = one,
+    .GetVariadicInputHomogeneity = one,
+    .GetVariadicOutputMinArity = one,
+    .GetVariadicOutputHomogeneity = one,
+    .CreateKernelV2 = create_conv_kernel,
+    .KernelComputeV2 = compute_conv,
+};
+
+/* onnxruntime's entry point: add the "drivemamba" domain with its two operators to the options. The
  * domain outlives every session that uses it (onnxruntime keeps the pointer), so it is never
  * released; one per registration, a few bytes. */
 __attribute__((visibility("default"))) OrtStatus *RegisterCustomOps(OrtSessionOptions *options,
@@ -263,5 +324,6 @@ __attribute__((visibility("default"))) OrtStatus *RegisterCustomOps(OrtSessionOp
     OrtCustomOpDomain *domain = NULL;
     TRY(CreateCustomOpDomain(api)("drivemamba", &domain));
     TRY(CustomOpDomain_Add(api)(domain, &selective_scan_op));
+    TRY(CustomOpDomain_Add(api)(domain, &causal_conv_op));
     return AddCustomOpDomain(api)(options, domain);
 }

@@ -595,3 +595,47 @@ int drivemamba_scan_bwd(const float *u, const float *delta, const float *A, cons
     }
     return failed ? 2 : 0;
 }
+
+/* Mamba's causal depthwise convolution and its SiLU, on [batch, L, d] rows (element (b, t, c) of
+ * x at x[b * sx[0] + t * sx[1] + c * sx[2]]; out contiguous [batch, L, d]):
+ *
+ *     out[b, t, c] = silu(bias[c] + sum_k w[c, k] * x[b, t - (K - 1) + k, c])   (x = 0 before t = 0)
+ *
+ * i.e. nn.Conv1d(d, d, K, groups=d, padding=K - 1) cut to the first L outputs, then SiLU. Where a
+ * step's channels are adjacent (sx[2] = 1), 8 channels to a vector; threads split the steps.
+ * bias may be NULL. Returns 1 for K outside [1, 16], 2 out of memory. */
+int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float *w, const float *bias, float *out,
+                                  int64_t batch, int64_t L, int64_t d, int64_t K, int n_threads) {
+    if (K < 1 || K > 16) return 1;
+    const int64_t vec_end = sx[2] == 1 ? d / VW * VW : 0; /* channels done 8 at a time */
+    float *wt = malloc(sizeof(float) * (size_t)(K * (d > 0 ? d : 1))); /* w as [K, d]: tap k's 8 weights adjacent */
+    if (!wt) return 2;
+    for (int64_t c = 0; c < d; ++c)
+        for (int64_t k = 0; k < K; ++k) wt[k * d + c] = w[c * K + k];
+#pragma omp parallel for schedule(static) num_threads(n_threads)
+    for (int64_t bt = 0; bt < batch * L; ++bt) {
+        const int64_t b = bt / L, t = bt % L;
+        const float *xb = x + b * sx[0];
+        float *o = out + bt * d;
+        for (int64_t c = 0; c < vec_end; c += VW) {
+            vf acc = splat(0.0f);
+            if (bias) acc = load(bias + c);
+            for (int64_t k = 0; k < K; ++k) {
+                const int64_t s = t - (K - 1) + k;
+                if (s < 0) continue;
+                acc += load(wt + k * d + c) * load(xb + s * sx[1] + c);
+            }
+            store(o + c, acc * vsigmoid(acc));
+        }
+        for (int64_t c = vec_end; c < d; ++c) {
+            float acc = bias ? bias[c] : 0.0f;
+            for (int64_t k = 0; k < K; ++k) {
+                const int64_t s = t - (K - 1) + k;
+                if (s >= 0) acc += w[c * K + k] * xb[s * sx[1] + c * sx[2]];
+            }
+            o[c] = acc * vsigmoid(splat(acc))[0];
+        }
+    }
+    free(wt);
+    return 0;
+}

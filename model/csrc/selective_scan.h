@@ -25,4 +25,7 @@ int drivemamba_scan_bwd(const float *u, const float *delta, const float *A, cons
                         float *dC_parts, float *dD, float *dz, float *dbias, int64_t batch, int64_t d,
                         int64_t L, int64_t N, int n_threads);
 
+int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float *w, const float *bias, float *out,
+                                  int64_t batch, int64_t L, int64_t d, int64_t K, int n_threads);
+
 #endif
