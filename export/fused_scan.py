@@ -3,7 +3,8 @@
 Exported with ``scan="fused"``, every selective scan of the model becomes one node
 ``drivemamba::SelectiveScan`` (inputs u, delta, A, B, C, D, z, delta_bias; attributes
 ``delta_softplus`` and ``layout``: 0 for mamba's [batch, d, L], 1 for the model's [batch, L, d]
-rows, as the model now exports it, with fewer Transpose nodes around each scan) instead of the
+rows, as the model now exports it, with fewer Transpose nodes around each scan; and ``reverse``,
+which runs B-Mamba's backward direction without flipping its inputs and output) instead of the
 few hundred plain operators of the chunked form. Stock onnxruntime cannot run such a file;
 ``OnnxRuntime`` loads this package's custom-operator library into the session
 (``csrc/ort_selective_scan.c``, built with the native scan kernel ``model/csrc/selective_scan.c``
@@ -52,33 +53,33 @@ def _(u, delta, A, B, C, D, z, delta_bias, delta_softplus):
 @torch.library.custom_op("drivemamba::selective_scan_rows", mutates_args=())
 def selective_scan_rows_op(
     u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor, z: Tensor, delta_bias: Tensor,
-    delta_softplus: bool,
+    delta_softplus: bool, reverse: bool,
 ) -> Tensor:  # fmt: skip
     """The scan in ``ssm.selective_scan_rows``'s layout (u, delta, z [B, L, d]; B, C [B, L, N]) as
-    one opaque operator (forward only): the node with ``layout = 1``."""
+    one opaque operator (forward only): the node with ``layout = 1`` (and ``reverse``)."""
     from drivemamba.model.ssm_native import selective_scan_native_rows
 
     with torch.no_grad():
-        return selective_scan_native_rows(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+        return selective_scan_native_rows(u, delta, A, B, C, D, z, delta_bias, delta_softplus, reverse)
 
 
 @selective_scan_rows_op.register_fake
-def _(u, delta, A, B, C, D, z, delta_bias, delta_softplus):
+def _(u, delta, A, B, C, D, z, delta_bias, delta_softplus, reverse):
     return torch.empty(u.shape, dtype=u.dtype, device=u.device)
 
 
 @torch.library.custom_op("drivemamba::causal_conv1d_silu", mutates_args=())
-def causal_conv1d_silu_op(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+def causal_conv1d_silu_op(x: Tensor, weight: Tensor, bias: Tensor, reverse: bool) -> Tensor:
     """A B-Mamba direction's causal depthwise convolution and SiLU on [B, L, d] rows as one opaque
     operator (forward only): the node ``drivemamba::CausalConv1dSiLU``."""
     from drivemamba.model.ssm_native import causal_conv1d_silu_rows
 
     with torch.no_grad():
-        return causal_conv1d_silu_rows(x, weight, bias)
+        return causal_conv1d_silu_rows(x, weight, bias, reverse)
 
 
 @causal_conv1d_silu_op.register_fake
-def _(x, weight, bias):
+def _(x, weight, bias, reverse):
     return torch.empty(x.shape, dtype=x.dtype, device=x.device)
 
 
@@ -103,6 +104,7 @@ def register_conv_schema():
         inputs=[defs.OpSchema.FormalParameter(name, "T") for name in ("x", "weight", "bias")],
         outputs=[defs.OpSchema.FormalParameter("out", "T")],
         type_constraints=[("T", ["tensor(float)"], "float32 tensors")],
+        attributes=[defs.OpSchema.Attribute("reverse", defs.OpSchema.AttrType.INT, "1: over the reversed sequence")],
     )
     defs.register_schema(schema)
     return schema
@@ -131,6 +133,7 @@ def register_onnx_schema():
         attributes=[
             defs.OpSchema.Attribute("delta_softplus", defs.OpSchema.AttrType.INT, "softplus on delta + bias"),
             defs.OpSchema.Attribute("layout", defs.OpSchema.AttrType.INT, "0: mamba's [B, d, L]; 1: [B, L, d]"),
+            defs.OpSchema.Attribute("reverse", defs.OpSchema.AttrType.INT, "1: from the last step back (layout 1)"),
         ],
     )
     defs.register_schema(schema)
@@ -146,15 +149,16 @@ def onnx_translation_table() -> dict:
     def translate(u, delta, A, B, C, D, z, delta_bias, delta_softplus: bool = False):
         return scan_node(u, delta, A, B, C, D, z, delta_bias, delta_softplus=int(delta_softplus), layout=0)
 
-    def translate_rows(u, delta, A, B, C, D, z, delta_bias, delta_softplus: bool = False):
-        return scan_node(u, delta, A, B, C, D, z, delta_bias, delta_softplus=int(delta_softplus), layout=1)
+    def translate_rows(u, delta, A, B, C, D, z, delta_bias, delta_softplus: bool = False, reverse: bool = False):
+        softplus = int(delta_softplus)
+        return scan_node(u, delta, A, B, C, D, z, delta_bias, delta_softplus=softplus, layout=1, reverse=int(reverse))
 
     conv_node = onnxscript.values.Op(
         onnxscript.values.Opset(domain=DOMAIN, version=1), CONV_OP_TYPE, register_conv_schema()
     )
 
-    def translate_conv(x, weight, bias):
-        return conv_node(x, weight, bias)
+    def translate_conv(x, weight, bias, reverse: bool = False):
+        return conv_node(x, weight, bias, reverse=int(reverse))
 
     return {
         torch.ops.drivemamba.selective_scan.default: translate,

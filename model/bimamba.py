@@ -35,9 +35,10 @@ from drivemamba.model.ssm import selective_scan_rows
 INVALID_DELTA = 100.0
 
 
-def causal_conv1d_silu(x: Tensor, conv: nn.Conv1d, backend: str) -> Tensor:
+def causal_conv1d_silu(x: Tensor, conv: nn.Conv1d, backend: str, reverse: bool = False) -> Tensor:
     """silu(conv(x)) over [batch, L, d] rows, causal: the first L outputs of the left-padded
-    depthwise convolution, as Mamba's. Where the scan runs natively (and no gradient is needed)
+    depthwise convolution, as Mamba's; with ``reverse``, causal in reversed time (the backward
+    direction's, on the unflipped rows). Where the scan runs natively (and no gradient is needed)
     one C kernel does it on the rows in place (nano: ~20x less time than Conv1d on the transposed
     rows, the transposes and the SiLU); exported with the fused scan it is one node; otherwise
     torch's Conv1d, as in training."""
@@ -46,13 +47,16 @@ def causal_conv1d_silu(x: Tensor, conv: nn.Conv1d, backend: str) -> Tensor:
     if backend == "fused_op":
         from drivemamba.export import fused_scan
 
-        return fused_scan.causal_conv1d_silu_op(x, conv.weight, conv.bias)
+        return fused_scan.causal_conv1d_silu_op(x, conv.weight, conv.bias, reverse)
     needs_grad = torch.is_grad_enabled() and (x.requires_grad or conv.weight.requires_grad)
     if backend == "native" and not needs_grad:
         from drivemamba.model import ssm_native
 
-        return ssm_native.causal_conv1d_silu_rows(x, conv.weight, conv.bias)
-    return F.silu(conv(x.transpose(1, 2))[..., : x.shape[1]]).transpose(1, 2)
+        return ssm_native.causal_conv1d_silu_rows(x, conv.weight, conv.bias, reverse)
+    if reverse:
+        x = x.flip(1)
+    out = F.silu(conv(x.transpose(1, 2))[..., : x.shape[1]]).transpose(1, 2)
+    return out.flip(1) if reverse else out
 
 
 class _Direction(nn.Module):
@@ -91,13 +95,14 @@ class _Direction(nn.Module):
         self.D = nn.Parameter(torch.ones(d_inner))
         self.D._no_weight_decay = True
 
-    def forward(self, x: Tensor, z: Tensor, valid: Tensor | None, backend: str) -> Tensor:
+    def forward(self, x: Tensor, z: Tensor, valid: Tensor | None, backend: str, reverse: bool = False) -> Tensor:
         """x, z: [batch, L, d_inner] (views of in_proj's output); valid: [batch, L] bool or None.
-        Returns [batch, L, d_inner]. Only the convolution runs channels-first; the scan takes the
-        token rows as they are (``selective_scan_rows``)."""
+        Returns [batch, L, d_inner]. The convolution and the scan take the token rows as they are
+        (``selective_scan_rows``); ``reverse`` runs both from the last token to the first, which
+        equals flipping x, z and valid along L, running forward and flipping the output back."""
         if valid is not None:
             x = x * valid[..., None].to(x.dtype)
-        x = causal_conv1d_silu(x, self.conv1d, backend)  # [batch, L, d_inner]
+        x = causal_conv1d_silu(x, self.conv1d, backend, reverse)  # [batch, L, d_inner]
         x_dbl = self.x_proj(x)  # [batch, L, dt_rank + 2N]
         dt, B, C = torch.split(x_dbl, [self.dt_rank, self.d_state, self.d_state], dim=-1)
         delta = F.linear(dt, self.dt_proj.weight)  # [batch, L, d_inner]; bias in the scan
@@ -117,6 +122,7 @@ class _Direction(nn.Module):
             delta_bias=self.dt_proj.bias.float(),
             delta_softplus=True,
             backend=backend,
+            reverse=reverse,
         )
 
 
@@ -161,13 +167,11 @@ class BiMamba(nn.Module):
         xz = self.in_proj(hidden)  # [batch, L, 2 d_inner]
         x, z = xz.chunk(2, dim=-1)  # each [batch, L, d_inner]
         y_forward = self.forward_ssm(x, z, valid, self.backend)
-        # The backward direction: the same x and z, flipped along the sequence. The flips are
-        # taken on the [batch, L, channels] layout, where a token is a contiguous row (flipping
-        # the innermost axis instead, as [batch, d_inner, L] would, costs onnxruntime ~2 ms a
-        # call for nano: its Slice with step -1 copies element by element).
-        x_b, z_b = xz.flip(1).chunk(2, dim=-1)
-        flipped_valid = None if valid is None else valid.flip(-1)
-        y_backward = self.backward_ssm(x_b, z_b, flipped_valid, self.backend).flip(1)
+        # The backward direction: the same x and z read from the last token to the first. The
+        # native kernels (and the fused ONNX nodes) run in reverse on the rows as they are; the
+        # other backends flip x, z and the output along the sequence (torch's and onnxruntime's
+        # flips copy: ~0.4 ms each for nano).
+        y_backward = self.backward_ssm(x, z, valid, self.backend, reverse=True)
         return self.out_proj((y_forward + y_backward) / 2)
 
 

@@ -326,9 +326,12 @@ def selective_scan_rows(
     delta_bias: Tensor | None = None,
     delta_softplus: bool = False,
     backend: str = "auto",
+    reverse: bool = False,
 ) -> Tensor:
     """``selective_scan`` with the sequence axis before the channels, as a layer's token rows lie:
     u, delta, z [batch, L, d]; B, C [batch, L, N]; returns [batch, L, d]. Same maths, same backends.
+    ``reverse``: the recurrence runs from the last step to the first (what flipping the inputs
+    along L, scanning and flipping the output back gives, which the other backends do).
 
     ``native`` (where no gradient is needed) and ``fused_op`` read and write the rows where they
     are, in any strides: no transposes to mamba's [batch, d, L] and back, which cost a Mamba layer
@@ -347,12 +350,17 @@ def selective_scan_rows(
     if backend == "native" and not needs_grad:
         from drivemamba.model import ssm_native
 
-        return ssm_native.selective_scan_native_rows(*inputs, delta_softplus)
+        return ssm_native.selective_scan_native_rows(*inputs, delta_softplus, reverse)
     if backend == "fused_op":
         from drivemamba.export import fused_scan
 
         if D is None or z is None or delta_bias is None:
             raise ValueError("the fused_op backend needs D, z and delta_bias")
-        return fused_scan.selective_scan_rows_op(*inputs, delta_softplus)
-    u, delta, B, C, z = map(channels_first, (u, delta, B, C, z))
-    return selective_scan(u, delta, A, B, C, D, z, delta_bias, delta_softplus, backend).transpose(1, 2)
+        return fused_scan.selective_scan_rows_op(*inputs, delta_softplus, reverse)
+
+    def prepare(t: Tensor | None) -> Tensor | None:
+        return None if t is None else channels_first(t.flip(1) if reverse else t)
+
+    u, delta, B, C, z = map(prepare, (u, delta, B, C, z))
+    out = selective_scan(u, delta, A, B, C, D, z, delta_bias, delta_softplus, backend).transpose(1, 2)
+    return out.flip(1) if reverse else out

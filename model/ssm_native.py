@@ -104,10 +104,10 @@ def _library() -> ctypes.CDLL | str:
     lib.drivemamba_scan_fwd.argtypes = [p] * 8 + [i32] + [p] * 2 + [i64] * 4 + [i32]
     lib.drivemamba_scan_fwd.restype = i32
     strides = ctypes.POINTER(i64)
-    lib.drivemamba_scan_fwd_strided.argtypes = [p, strides, p, strides] + [p] * 5 + [strides, p, i32, p, strides]
+    lib.drivemamba_scan_fwd_strided.argtypes = [p, strides, p, strides] + [p] * 5 + [strides, p, i32, i32, p, strides]
     lib.drivemamba_scan_fwd_strided.argtypes += [i64] * 4 + [i32]
     lib.drivemamba_scan_fwd_strided.restype = i32
-    lib.drivemamba_causal_conv1d_silu.argtypes = [p, strides, p, p, p] + [i64] * 4 + [i32]
+    lib.drivemamba_causal_conv1d_silu.argtypes = [p, strides, p, p, i32, p] + [i64] * 4 + [i32]
     lib.drivemamba_causal_conv1d_silu.restype = i32
     lib.drivemamba_scan_bwd.argtypes = [p] * 8 + [i32] + [p] * 10 + [i64] * 4 + [i32]
     lib.drivemamba_scan_bwd.restype = i32
@@ -235,9 +235,11 @@ def selective_scan_native_rows(
     z: Tensor | None = None,
     delta_bias: Tensor | None = None,
     delta_softplus: bool = False,
+    reverse: bool = False,
 ) -> Tensor:
     """``ssm.selective_scan_rows`` on the C kernel, forward only: u, delta, z [batch, L, d] in any
-    strides (read where they lie), B, C [batch, L, N]; returns a contiguous [batch, L, d]."""
+    strides (read where they lie), B, C [batch, L, N]; returns a contiguous [batch, L, d]. With
+    ``reverse`` the recurrence runs from the last step to the first."""
     if u.device.type != "cpu":
         raise RuntimeError("the native selective scan runs on CPU tensors only")
     if A.shape[1] > MAX_STATE:
@@ -256,7 +258,7 @@ def selective_scan_native_rows(
     with torch.no_grad():
         status = _lib().drivemamba_scan_fwd_strided(
             _ptr(u), strides(u), _ptr(delta), strides(delta), *_pointers(A, B, C, D, z), strides(z),
-            _ptr(delta_bias), int(delta_softplus), _ptr(out), strides(out), batch, d, length, A.shape[1],
+            _ptr(delta_bias), int(delta_softplus), int(reverse), _ptr(out), strides(out), batch, d, length, A.shape[1],
             torch.get_num_threads(),
         )  # fmt: skip
     if status != 0:
@@ -264,10 +266,11 @@ def selective_scan_native_rows(
     return out
 
 
-def causal_conv1d_silu_rows(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+def causal_conv1d_silu_rows(x: Tensor, weight: Tensor, bias: Tensor | None = None, reverse: bool = False) -> Tensor:
     """silu(causal depthwise conv1d) on [batch, L, d] rows in any strides, forward only: what
     ``F.silu(nn.Conv1d(d, d, K, groups=d, padding=K - 1)(x.transpose(1, 2))[..., :L])`` gives,
-    transposed, without the transposes. weight: [d, 1, K]; returns a contiguous [batch, L, d]."""
+    transposed, without the transposes. weight: [d, 1, K]; returns a contiguous [batch, L, d].
+    With ``reverse``, the same over the time-reversed sequence, returned in the original order."""
     if x.device.type != "cpu":
         raise RuntimeError("the native convolution runs on CPU tensors only")
     batch, length, d = x.shape
@@ -279,7 +282,8 @@ def causal_conv1d_silu_rows(x: Tensor, weight: Tensor, bias: Tensor | None = Non
     out = torch.empty(batch, length, d)
     with torch.no_grad():
         status = _lib().drivemamba_causal_conv1d_silu(
-            _ptr(x), (ctypes.c_int64 * 3)(*x.stride()), _ptr(w), _ptr(b), _ptr(out), batch, length, d, w.shape[1],
+            _ptr(x), (ctypes.c_int64 * 3)(*x.stride()), _ptr(w), _ptr(b), int(reverse), _ptr(out), batch, length, d,
+            w.shape[1],
             torch.get_num_threads(),
         )  # fmt: skip
     if status != 0:

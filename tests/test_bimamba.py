@@ -129,18 +129,22 @@ def test_block_is_a_pre_norm_residual():
 
 @pytest.mark.skipif("native" not in available_backends(), reason="native backend unavailable")
 @pytest.mark.parametrize(("batch", "length", "d", "k"), [(1, 300, 64, 4), (3, 7, 13, 4), (2, 1, 16, 3), (1, 20, 24, 1)])
-def test_native_causal_convolution_matches_conv1d(batch, length, d, k):
+@pytest.mark.parametrize("reverse", [False, True], ids=["causal", "reverse"])
+def test_native_causal_convolution_matches_conv1d(batch, length, d, k, reverse):
     """The C kernel's silu(causal depthwise conv) on [batch, L, d] rows (here the first half of a
     wider tensor, as in_proj's output is chunked; d = 13 leaves channels outside the 8-wide vectors)
-    equals torch's Conv1d with left padding, cut to L, on the transposed rows."""
+    equals torch's Conv1d with left padding, cut to L, on the transposed rows; reversed, the same
+    on the rows flipped along L, flipped back."""
     from drivemamba.model.bimamba import causal_conv1d_silu
 
     torch.manual_seed(batch + length)
     conv = torch.nn.Conv1d(d, d, k, groups=d, padding=k - 1)
     x = torch.randn(batch, length, 2 * d)[..., :d]
     with torch.no_grad():
-        expected = F.silu(conv(x.transpose(1, 2))[..., :length]).transpose(1, 2)
-        got = causal_conv1d_silu(x, conv, "native")
+        source = x.flip(1) if reverse else x
+        expected = F.silu(conv(source.transpose(1, 2))[..., :length]).transpose(1, 2)
+        expected = expected.flip(1) if reverse else expected
+        got = causal_conv1d_silu(x, conv, "native", reverse=reverse)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
     # under autograd the convolution stays torch's, which differentiates it
     x.requires_grad_()

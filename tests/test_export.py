@@ -107,7 +107,7 @@ def test_runtime_metadata_and_warmup(test_export):
     assert runtime.warmup(frames=1) > 0
 
 
-def _one_scan_session(softplus: int, layout: int | None = None):
+def _one_scan_session(softplus: int, layout: int | None = None, reverse: int = 0):
     """An onnxruntime session over one drivemamba::SelectiveScan node, with the package's library
     (``layout`` None: the attribute left out, as in files written before it existed)."""
     import onnxruntime as ort
@@ -116,6 +116,7 @@ def _one_scan_session(softplus: int, layout: int | None = None):
     from drivemamba.export.fused_scan import DOMAIN, INPUTS, onnxruntime_library
 
     attributes = {"delta_softplus": softplus} | ({} if layout is None else {"layout": layout})
+    attributes |= {"reverse": reverse} if reverse else {}
     node = helper.make_node("SelectiveScan", list(INPUTS), ["out"], domain=DOMAIN, **attributes)
     inputs = [helper.make_tensor_value_info(name, TensorProto.FLOAT, None) for name in INPUTS]
     graph = helper.make_graph([node], "scan", inputs, [helper.make_tensor_value_info("out", TensorProto.FLOAT, None)])
@@ -125,9 +126,11 @@ def _one_scan_session(softplus: int, layout: int | None = None):
     return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
 
 
-@pytest.mark.parametrize("layout", [None, 0, 1], ids=["no-layout", "layout-0", "rows-layout-1"])
+@pytest.mark.parametrize(
+    ("layout", "reverse"), [(None, 0), (0, 0), (1, 0), (1, 1)], ids=["no-layout", "layout-0", "rows", "rows-reverse"]
+)
 @pytest.mark.parametrize(("batch", "n", "length", "softplus"), [(1, 16, 64, 1), (2, 5, 37, 0), (3, 9, 1, 1)])
-def test_the_onnxruntime_scan_kernel_matches_the_reference(batch, n, length, softplus, layout):
+def test_the_onnxruntime_scan_kernel_matches_the_reference(batch, n, length, softplus, layout, reverse):
     from drivemamba.model.ssm import selective_scan
 
     g = torch.Generator().manual_seed(batch * 100 + n)
@@ -142,10 +145,14 @@ def test_the_onnxruntime_scan_kernel_matches_the_reference(batch, n, length, sof
         "z": torch.randn(batch, d, length, generator=g),
         "delta_bias": torch.randn(d, generator=g) * 0.1,
     }
-    session = _one_scan_session(softplus, layout)
+    session = _one_scan_session(softplus, layout, reverse)
     rows = {k: v.transpose(1, 2).contiguous() if v.dim() == 3 else v for k, v in feeds.items()}
     (out,) = session.run(None, {k: v.numpy() for k, v in (rows if layout == 1 else feeds).items()})
-    expected = selective_scan(**feeds, delta_softplus=bool(softplus), backend="reference")
+    if reverse:  # the reference over the sequence flipped along L, flipped back
+        flipped = {k: v.flip(-1) if v.dim() == 3 else v for k, v in feeds.items()}
+        expected = selective_scan(**flipped, delta_softplus=bool(softplus), backend="reference").flip(-1)
+    else:
+        expected = selective_scan(**feeds, delta_softplus=bool(softplus), backend="reference")
     got = torch.from_numpy(out).transpose(1, 2) if layout == 1 else torch.from_numpy(out)
     torch.testing.assert_close(got, expected, rtol=6e-4, atol=2e-3)
 
@@ -173,6 +180,14 @@ def test_the_onnxruntime_convolution_kernel_matches_conv1d():
     (out,) = session.run(None, feeds)
     with torch.no_grad():
         expected = torch.nn.functional.silu(conv(x.transpose(1, 2))[..., :33]).transpose(1, 2)
+    torch.testing.assert_close(torch.from_numpy(out), expected, rtol=1e-5, atol=1e-6)
+    reverse_node = helper.make_node(CONV_OP_TYPE, list(names), ["out"], domain=DOMAIN, reverse=1)
+    graph = helper.make_graph([reverse_node], "conv", inputs, graph.output)
+    model = helper.make_model(graph, opset_imports=model.opset_import)
+    reverse = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    (out,) = reverse.run(None, feeds)
+    with torch.no_grad():
+        expected = torch.nn.functional.silu(conv(x.flip(1).transpose(1, 2))[..., :33]).transpose(1, 2).flip(1)
     torch.testing.assert_close(torch.from_numpy(out), expected, rtol=1e-5, atol=1e-6)
     feeds["weight"] = np.zeros((19, 1, 4), np.float32)
     with pytest.raises(ort.capi.onnxruntime_pybind11_state.InvalidArgument, match="weight must be"):
@@ -205,3 +220,5 @@ def test_the_onnxruntime_scan_kernel_refuses_mismatched_shapes():
         _one_scan_session(0, layout=1).run(None, feeds)
     with pytest.raises(Exception, match="layout must be 0 or 1"):
         _one_scan_session(0, layout=2)
+    with pytest.raises(Exception, match="reverse = 1 needs layout = 1"):
+        _one_scan_session(0, layout=0, reverse=1)

@@ -159,13 +159,18 @@ def as_rows(inputs):
 @pytest.mark.parametrize("length", [1, 7, 300])
 @pytest.mark.parametrize("n", [16, 5])
 @pytest.mark.parametrize("with_options", [False, True], ids=["bare", "D-z-bias-softplus"])
-def test_rows_layout_matches_reference(backend, length, n, with_options):
+@pytest.mark.parametrize("reverse", [False, True], ids=["forward", "reverse"])
+def test_rows_layout_matches_reference(backend, length, n, with_options, reverse):
     """selective_scan_rows on strided views ([batch, L, d]; d = 13 leaves a partial block of 8
-    channels) gives the reference's values, transposed."""
+    channels) gives the reference's values, transposed; reversed, the reference's on the
+    sequence flipped along L, flipped back."""
     inputs = make_inputs(3, 13, length, n, seed=length + n, with_options=with_options)
-    expected = selective_scan_reference(**inputs, delta_softplus=with_options)
+    flipped = {k: v.flip(-1) if v.dim() == 3 else v for k, v in inputs.items()}
+    expected = selective_scan_reference(**(flipped if reverse else inputs), delta_softplus=with_options)
+    expected = expected.flip(-1) if reverse else expected
     with torch.no_grad():
-        got = ssm.selective_scan_rows(**as_rows(inputs), delta_softplus=with_options, backend=backend)
+        rows = as_rows(inputs)
+        got = ssm.selective_scan_rows(**rows, delta_softplus=with_options, backend=backend, reverse=reverse)
     assert got.shape == (3, length, 13)
     torch.testing.assert_close(got.transpose(1, 2), expected, rtol=RTOL, atol=ATOL)
 

@@ -5,7 +5,7 @@
  * RegisterCustomOps, which adds the operator's domain to the session options. The kernel reads
  * the node's eight inputs in place (u, delta, z [batch, d, L]; A [d, N]; B, C [batch, N, L];
  * D, delta_bias [d]; attribute delta_softplus; with attribute layout = 1, u, delta, z and the
- * output are [batch, L, d] and B, C [batch, L, N]), lays B and C out as [batch, L, N] with N padded
+ * output are [batch, L, d] and B, C [batch, L, N], and reverse = 1 runs from the last step back), lays B and C out as [batch, L, N] with N padded
  * to a multiple of 8 where they are not already (the layout of ../../model/csrc/selective_scan.c,
  * linked into the same library), and writes the output straight into onnxruntime's buffer.
  *
@@ -110,7 +110,8 @@ void drivemamba_ort_set_threads(int threads) { scan_threads = threads > 0 ? thre
 typedef struct {
     const OrtApi *api;
     int softplus;
-    int64_t layout; /* 0: mamba's [batch, d, L] (the default); 1: [batch, L, d] rows */
+    int64_t layout;  /* 0: mamba's [batch, d, L] (the default); 1: [batch, L, d] rows */
+    int64_t reverse; /* 1: from the last step to the first (rows layout only); default 0 */
 } kernel;
 
 /* Evaluate a call returning OrtStatus*; on an error, return it from the enclosing function. */
@@ -195,7 +196,7 @@ static OrtStatus *compute(void *op_kernel, OrtKernelContext *context) {
     if (rows) {
         const int64_t strides[3] = {L * d, d, 1}; /* (batch, step, channel) of every [batch, L, d] */
         failed = drivemamba_scan_fwd_strided(in[0], strides, in[1], strides, A, B, C, in[5], in[6], strides, in[7],
-                                             k->softplus, out, strides, batch, d, L, Np, threads);
+                                             k->softplus, (int)k->reverse, out, strides, batch, d, L, Np, threads);
     } else {
         failed = drivemamba_scan_fwd(in[0], in[1], A, B, C, in[5], in[6], in[7], k->softplus, out, NULL, batch, d,
                                      L, Np, threads);
@@ -215,11 +216,17 @@ static OrtStatus *create_kernel(const OrtCustomOp *op, const OrtApi *api, const 
     status = KernelInfoGetAttribute_int64(api)(info, "layout", &layout);
     if (status) ReleaseStatus(api)(status); /* absent: mamba's layout, as files before the attribute */
     if (layout != 0 && layout != 1) return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan: layout must be 0 or 1");
+    int64_t reverse = 0;
+    status = KernelInfoGetAttribute_int64(api)(info, "reverse", &reverse);
+    if (status) ReleaseStatus(api)(status); /* absent: forward in time */
+    if (reverse != 0 && !(reverse == 1 && layout == 1))
+        return error(api, ORT_INVALID_ARGUMENT, "SelectiveScan: reverse = 1 needs layout = 1");
     kernel *k = malloc(sizeof(kernel));
     if (!k) return error(api, ORT_FAIL, "SelectiveScan: out of memory");
     k->api = api;
     k->softplus = softplus != 0;
     k->layout = layout;
+    k->reverse = reverse;
     *out = k;
     return NULL;
 }
@@ -254,7 +261,8 @@ static const OrtCustomOp selective_scan_op = {
     .KernelComputeV2 = compute,
 };
 
-/* --- drivemamba::CausalConv1dSiLU: x [batch, L, d], weight [d, 1, K], bias [d] -> [batch, L, d] --- */
+/* --- drivemamba::CausalConv1dSiLU: x [batch, L, d], weight [d, 1, K], bias [d] -> [batch, L, d];
+ * attribute reverse (0 or 1): over the time-reversed sequence --------------------------------- */
 
 static OrtStatus *compute_conv(void *op_kernel, OrtKernelContext *context) {
     const kernel *k = op_kernel;
@@ -277,16 +285,21 @@ static OrtStatus *compute_conv(void *op_kernel, OrtKernelContext *context) {
     if (batch * L * d == 0) return NULL;
     const int64_t strides[3] = {L * d, d, 1};
     const int threads = scan_threads ? scan_threads : omp_get_max_threads();
-    const int failed = drivemamba_causal_conv1d_silu(x, strides, w, bias, out, batch, L, d, K, threads);
+    const int failed = drivemamba_causal_conv1d_silu(x, strides, w, bias, (int)k->reverse, out, batch, L, d, K, threads);
     return failed ? error(api, ORT_FAIL, "CausalConv1dSiLU: the kernel failed") : NULL;
 }
 
 static OrtStatus *create_conv_kernel(const OrtCustomOp *op, const OrtApi *api, const OrtKernelInfo *info,
                                      void **out) {
-    (void)op, (void)info;
+    (void)op;
+    int64_t reverse = 0;
+    OrtStatus *status = KernelInfoGetAttribute_int64(api)(info, "reverse", &reverse);
+    if (status) ReleaseStatus(api)(status); /* absent: causal in time */
+    if (reverse != 0 && reverse != 1) return error(api, ORT_INVALID_ARGUMENT, "CausalConv1dSiLU: reverse must be 0 or 1");
     kernel *k = calloc(1, sizeof(kernel));
     if (!k) return error(api, ORT_FAIL, "CausalConv1dSiLU: out of memory");
     k->api = api;
+    k->reverse = reverse;
     *out = k;
     return NULL;
 }

@@ -369,12 +369,10 @@ static inline __attribute__((always_inline)) void block_fwd_lanes(
  * row. A tensor whose steps are adjacent (s[1] = 1) is used in place; the others are gathered
  * into contiguous per-channel rows (and the output scattered back) by register transposes. z and
  * sz may be NULL. */
-int drivemamba_scan_fwd_strided(const float *u, const int64_t *su, const float *delta, const int64_t *sdelta,
-                                const float *A, const float *B, const float *C, const float *D, const float *z,
-                                const int64_t *sz, const float *bias, int softplus, float *out,
-                                const int64_t *sout, int64_t batch, int64_t d, int64_t L, int64_t N,
-                                int n_threads) {
-    if (N > MAX_STATE || N % VW != 0) return 1;
+static int scan_fwd_strided(const float *u, const int64_t *su, const float *delta, const int64_t *sdelta,
+                            const float *A, const float *B, const float *C, const float *D, const float *z,
+                            const int64_t *sz, const float *bias, int softplus, float *out, const int64_t *sout,
+                            int64_t batch, int64_t d, int64_t L, int64_t N, int n_threads) {
     const int V = (int)(N / VW);
     const int64_t blocks = (d + VW - 1) / VW;
     int failed = 0;
@@ -444,6 +442,38 @@ int drivemamba_scan_fwd_strided(const float *u, const int64_t *su, const float *
         leave_ftz(csr);
     }
     return failed ? 2 : 0;
+}
+
+/* The strided forward (above); with reverse, the recurrence runs from step L - 1 down to 0 (the
+ * backward direction of a bidirectional layer, without flipping its inputs and output): the
+ * forward over the time-reversed sequence, each tensor read from its last step with its step
+ * stride negated, B and C copied in reverse order. */
+int drivemamba_scan_fwd_strided(const float *u, const int64_t *su, const float *delta, const int64_t *sdelta,
+                                const float *A, const float *B, const float *C, const float *D, const float *z,
+                                const int64_t *sz, const float *bias, int softplus, int reverse, float *out,
+                                const int64_t *sout, int64_t batch, int64_t d, int64_t L, int64_t N,
+                                int n_threads) {
+    if (N > MAX_STATE || N % VW != 0) return 1;
+    if (!reverse || L <= 1)
+        return scan_fwd_strided(u, su, delta, sdelta, A, B, C, D, z, sz, bias, softplus, out, sout, batch, d, L, N,
+                                n_threads);
+    const int64_t ru[3] = {su[0], -su[1], su[2]}, rdelta[3] = {sdelta[0], -sdelta[1], sdelta[2]};
+    const int64_t rout[3] = {sout[0], -sout[1], sout[2]};
+    int64_t rz[3] = {0, 0, 0};
+    if (z) rz[0] = sz[0], rz[1] = -sz[1], rz[2] = sz[2];
+    float *BC = malloc(sizeof(float) * (size_t)(2 * batch * L * N));
+    if (!BC) return 2;
+    float *Br = BC, *Cr = BC + batch * L * N;
+    for (int64_t b = 0; b < batch; ++b)
+        for (int64_t t = 0; t < L; ++t) {
+            memcpy(Br + (b * L + t) * N, B + (b * L + L - 1 - t) * N, sizeof(float) * (size_t)N);
+            memcpy(Cr + (b * L + t) * N, C + (b * L + L - 1 - t) * N, sizeof(float) * (size_t)N);
+        }
+    const int status = scan_fwd_strided(u + (L - 1) * su[1], ru, delta + (L - 1) * sdelta[1], rdelta, A, Br, Cr, D,
+                                        z ? z + (L - 1) * sz[1] : NULL, z ? rz : NULL, bias, softplus,
+                                        out + (L - 1) * sout[1], rout, batch, d, L, N, n_threads);
+    free(BC);
+    return status;
 }
 
 /* Per-thread scratch of the backward pass. */
@@ -601,11 +631,13 @@ int drivemamba_scan_bwd(const float *u, const float *delta, const float *A, cons
  *
  *     out[b, t, c] = silu(bias[c] + sum_k w[c, k] * x[b, t - (K - 1) + k, c])   (x = 0 before t = 0)
  *
- * i.e. nn.Conv1d(d, d, K, groups=d, padding=K - 1) cut to the first L outputs, then SiLU. Where a
- * step's channels are adjacent (sx[2] = 1), 8 channels to a vector; threads split the steps.
+ * i.e. nn.Conv1d(d, d, K, groups=d, padding=K - 1) cut to the first L outputs, then SiLU; with
+ * reverse, the same over the time-reversed sequence, written back in the original order (the
+ * backward direction's convolution, without flips). Where a step's channels are adjacent
+ * (sx[2] = 1), 8 channels to a vector; threads split the steps.
  * bias may be NULL. Returns 1 for K outside [1, 16], 2 out of memory. */
-int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float *w, const float *bias, float *out,
-                                  int64_t batch, int64_t L, int64_t d, int64_t K, int n_threads) {
+int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float *w, const float *bias, int reverse,
+                                  float *out, int64_t batch, int64_t L, int64_t d, int64_t K, int n_threads) {
     if (K < 1 || K > 16) return 1;
     const int64_t vec_end = sx[2] == 1 ? d / VW * VW : 0; /* channels done 8 at a time */
     float *wt = malloc(sizeof(float) * (size_t)(K * (d > 0 ? d : 1))); /* w as [K, d]: tap k's 8 weights adjacent */
@@ -615,15 +647,17 @@ int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float
 #pragma omp parallel for schedule(static) num_threads(n_threads)
     for (int64_t bt = 0; bt < batch * L; ++bt) {
         const int64_t b = bt / L, t = bt % L;
-        const float *xb = x + b * sx[0];
-        float *o = out + bt * d;
+        /* reversed: step t of the reversed sequence is step L - 1 - t */
+        const int64_t st = reverse ? -sx[1] : sx[1];
+        const float *xb = x + b * sx[0] + (reverse ? (L - 1) * sx[1] : 0);
+        float *o = out + (b * L + (reverse ? L - 1 - t : t)) * d;
         for (int64_t c = 0; c < vec_end; c += VW) {
             vf acc = splat(0.0f);
             if (bias) acc = load(bias + c);
             for (int64_t k = 0; k < K; ++k) {
                 const int64_t s = t - (K - 1) + k;
                 if (s < 0) continue;
-                acc += load(wt + k * d + c) * load(xb + s * sx[1] + c);
+                acc += load(wt + k * d + c) * load(xb + s * st + c);
             }
             store(o + c, acc * vsigmoid(acc));
         }
@@ -631,7 +665,7 @@ int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float
             float acc = bias ? bias[c] : 0.0f;
             for (int64_t k = 0; k < K; ++k) {
                 const int64_t s = t - (K - 1) + k;
-                if (s >= 0) acc += w[c * K + k] * xb[s * sx[1] + c * sx[2]];
+                if (s >= 0) acc += w[c * K + k] * xb[s * st + c * sx[2]];
             }
             o[c] = acc * vsigmoid(splat(acc))[0];
         }

@@ -15,7 +15,7 @@ int drivemamba_scan_fwd(const float *u, const float *delta, const float *A, cons
 
 int drivemamba_scan_fwd_strided(const float *u, const int64_t *su, const float *delta, const int64_t *sdelta,
                                 const float *A, const float *B, const float *C, const float *D, const float *z,
-                                const int64_t *sz, const float *bias, int softplus, float *out,
+                                const int64_t *sz, const float *bias, int softplus, int reverse, float *out,
                                 const int64_t *sout, int64_t batch, int64_t d, int64_t L, int64_t N,
                                 int n_threads);
 
@@ -25,7 +25,7 @@ int drivemamba_scan_bwd(const float *u, const float *delta, const float *A, cons
                         float *dC_parts, float *dD, float *dz, float *dbias, int64_t batch, int64_t d,
                         int64_t L, int64_t N, int n_threads);
 
-int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float *w, const float *bias, float *out,
-                                  int64_t batch, int64_t L, int64_t d, int64_t K, int n_threads);
+int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float *w, const float *bias, int reverse,
+                                  float *out, int64_t batch, int64_t L, int64_t d, int64_t K, int n_threads);
 
 #endif
