@@ -9,6 +9,9 @@ One layer reads a token sequence in both directions::
 
 where ssm(x, z) = selective_scan(silu(conv1d(x)), dt, A, B, C, D, z) with dt, B, C from x_proj of
 the convolved x, as in Mamba. ``BiMambaBlock`` adds the pre-norm residual: h + layer(norm(h)).
+Everything runs on the [batch, L, channels] token rows; the native kernels (and the fused ONNX
+nodes) run the causal convolution and the scan on them in place, the backward direction read
+from the last token back, so its flips are never materialised (other backends do flip).
 
 Validity mask: DriveMamba's sequences hold memory slots that may be empty. A token marked
 invalid must not change any valid token's output, whatever its content. Zeroing it is not
