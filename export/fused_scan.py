@@ -88,53 +88,40 @@ CONV_OP_TYPE = "CausalConv1dSiLU"
 
 
 @functools.cache
-def register_conv_schema():
-    """Declare the convolution node to onnx, once per process."""
+def register_schema(op_type: str):
+    """Declare one of the package's nodes to onnx (inputs, output, type, attributes), once per
+    process: ``OP_TYPE`` (the scan) or ``CONV_OP_TYPE`` (the convolution)."""
     from onnx import defs
 
     try:
-        return defs.get_schema(CONV_OP_TYPE, 1, DOMAIN)
+        return defs.get_schema(op_type, 1, DOMAIN)
     except defs.SchemaError:
         pass
-    schema = defs.OpSchema(
-        CONV_OP_TYPE,
-        DOMAIN,
-        1,
-        doc="silu(causal depthwise conv1d): x [B, L, d], weight [d, 1, K], bias [d] -> [B, L, d]",
-        inputs=[defs.OpSchema.FormalParameter(name, "T") for name in ("x", "weight", "bias")],
-        outputs=[defs.OpSchema.FormalParameter("out", "T")],
-        type_constraints=[("T", ["tensor(float)"], "float32 tensors")],
-        attributes=[defs.OpSchema.Attribute("reverse", defs.OpSchema.AttrType.INT, "1: over the reversed sequence")],
-    )
-    defs.register_schema(schema)
-    return schema
-
-
-@functools.cache
-def register_onnx_schema():
-    """Declare the node to onnx (its inputs, output, type and attribute), once per process."""
-    from onnx import defs
-
-    try:
-        return defs.get_schema(OP_TYPE, 1, DOMAIN)
-    except defs.SchemaError:
-        pass
-    schema = defs.OpSchema(
-        OP_TYPE,
-        DOMAIN,
-        1,
-        doc=(
+    INT = defs.OpSchema.AttrType.INT
+    reverse = defs.OpSchema.Attribute("reverse", INT, "1: over the sequence from its last step back")
+    if op_type == OP_TYPE:
+        doc = (
             "mamba_ssm's selective_scan_fn: u, delta, z [B, d, L]; A [d, N]; B, C [B, N, L]; D, delta_bias [d]; "
             "with layout = 1 the sequence axis comes first: u, delta, z, out [B, L, d]; B, C [B, L, N]"
-        ),
-        inputs=[defs.OpSchema.FormalParameter(name, "T") for name in INPUTS],
+        )
+        inputs = INPUTS
+        attributes = [
+            defs.OpSchema.Attribute("delta_softplus", INT, "softplus on delta + bias"),
+            defs.OpSchema.Attribute("layout", INT, "0: mamba's [B, d, L]; 1: [B, L, d]"),
+            reverse,  # with layout 1 only
+        ]
+    else:
+        doc = "silu(causal depthwise conv1d): x [B, L, d], weight [d, 1, K], bias [d] -> [B, L, d]"
+        inputs, attributes = ("x", "weight", "bias"), [reverse]
+    schema = defs.OpSchema(
+        op_type,
+        DOMAIN,
+        1,
+        doc=doc,
+        inputs=[defs.OpSchema.FormalParameter(name, "T") for name in inputs],
         outputs=[defs.OpSchema.FormalParameter("out", "T")],
         type_constraints=[("T", ["tensor(float)"], "float32 tensors")],
-        attributes=[
-            defs.OpSchema.Attribute("delta_softplus", defs.OpSchema.AttrType.INT, "softplus on delta + bias"),
-            defs.OpSchema.Attribute("layout", defs.OpSchema.AttrType.INT, "0: mamba's [B, d, L]; 1: [B, L, d]"),
-            defs.OpSchema.Attribute("reverse", defs.OpSchema.AttrType.INT, "1: from the last step back (layout 1)"),
-        ],
+        attributes=attributes,
     )
     defs.register_schema(schema)
     return schema
@@ -144,7 +131,8 @@ def onnx_translation_table() -> dict:
     """For ``torch.onnx.export(custom_translation_table=...)``: the operator -> the ONNX node."""
     import onnxscript
 
-    scan_node = onnxscript.values.Op(onnxscript.values.Opset(domain=DOMAIN, version=1), OP_TYPE, register_onnx_schema())
+    opset = onnxscript.values.Opset(domain=DOMAIN, version=1)
+    scan_node = onnxscript.values.Op(opset, OP_TYPE, register_schema(OP_TYPE))
 
     def translate(u, delta, A, B, C, D, z, delta_bias, delta_softplus: bool = False):
         return scan_node(u, delta, A, B, C, D, z, delta_bias, delta_softplus=int(delta_softplus), layout=0)
@@ -153,9 +141,7 @@ def onnx_translation_table() -> dict:
         softplus = int(delta_softplus)
         return scan_node(u, delta, A, B, C, D, z, delta_bias, delta_softplus=softplus, layout=1, reverse=int(reverse))
 
-    conv_node = onnxscript.values.Op(
-        onnxscript.values.Opset(domain=DOMAIN, version=1), CONV_OP_TYPE, register_conv_schema()
-    )
+    conv_node = onnxscript.values.Op(opset, CONV_OP_TYPE, register_schema(CONV_OP_TYPE))
 
     def translate_conv(x, weight, bias, reverse: bool = False):
         return conv_node(x, weight, bias, reverse=int(reverse))

@@ -241,25 +241,19 @@ static int required(const OrtCustomOp *op, size_t i) { (void)op; (void)i; return
 static int default_memory(const OrtCustomOp *op, size_t i) { (void)op; (void)i; return MEM_TYPE_DEFAULT; }
 static int one(const OrtCustomOp *op) { (void)op; return 1; }
 
-static const OrtCustomOp selective_scan_op = {
-    .version = API_VERSION,
-    .GetName = op_name,
-    .GetExecutionProviderType = op_provider,
-    .GetInputType = float_type,
-    .GetInputTypeCount = input_count,
-    .GetOutputType = float_type,
-    .GetOutputTypeCount = output_count,
-    .KernelDestroy = destroy_kernel,
-    .GetInputCharacteristic = required,
-    .GetOutputCharacteristic = required,
-    .GetInputMemoryType = default_memory,
-    .GetVariadicInputMinArity = one,
-    .GetVariadicInputHomogeneity = one,
-    .GetVariadicOutputMinArity = one,
-    .GetVariadicOutputHomogeneity = one,
-    .CreateKernelV2 = create_kernel,
-    .KernelComputeV2 = compute,
-};
+/* An operator of float inputs and one float output, all required, on the CPU. */
+#define FLOAT_OP(name_fn, input_count_fn, create_fn, compute_fn)                                              \
+    {                                                                                                       \
+        .version = API_VERSION, .GetName = name_fn, .GetExecutionProviderType = op_provider,                \
+        .GetInputType = float_type, .GetInputTypeCount = input_count_fn, .GetOutputType = float_type,       \
+        .GetOutputTypeCount = output_count, .KernelDestroy = destroy_kernel,                                \
+        .GetInputCharacteristic = required, .GetOutputCharacteristic = required,                            \
+        .GetInputMemoryType = default_memory, .GetVariadicInputMinArity = one,                              \
+        .GetVariadicInputHomogeneity = one, .GetVariadicOutputMinArity = one,                               \
+        .GetVariadicOutputHomogeneity = one, .CreateKernelV2 = create_fn, .KernelComputeV2 = compute_fn,    \
+    }
+
+static const OrtCustomOp selective_scan_op = FLOAT_OP(op_name, input_count, create_kernel, compute);
 
 /* --- drivemamba::CausalConv1dSiLU: x [batch, L, d], weight [d, 1, K], bias [d] -> [batch, L, d];
  * attribute reverse (0 or 1): over the time-reversed sequence --------------------------------- */
@@ -307,25 +301,7 @@ static OrtStatus *create_conv_kernel(const OrtCustomOp *op, const OrtApi *api, c
 static const char *conv_name(const OrtCustomOp *op) { (void)op; return "CausalConv1dSiLU"; }
 static size_t conv_input_count(const OrtCustomOp *op) { (void)op; return 3; }
 
-static const OrtCustomOp causal_conv_op = {
-    .version = API_VERSION,
-    .GetName = conv_name,
-    .GetExecutionProviderType = op_provider,
-    .GetInputType = float_type,
-    .GetInputTypeCount = conv_input_count,
-    .GetOutputType = float_type,
-    .GetOutputTypeCount = output_count,
-    .KernelDestroy = destroy_kernel,
-    .GetInputCharacteristic = required,
-    .GetOutputCharacteristic = required,
-    .GetInputMemoryType = default_memory,
-    .GetVariadicInputMinArity = one,
-    .GetVariadicInputHomogeneity = one,
-    .GetVariadicOutputMinArity = one,
-    .GetVariadicOutputHomogeneity = one,
-    .CreateKernelV2 = create_conv_kernel,
-    .KernelComputeV2 = compute_conv,
-};
+static const OrtCustomOp causal_conv_op = FLOAT_OP(conv_name, conv_input_count, create_conv_kernel, compute_conv);
 
 /* onnxruntime's entry point: add the "drivemamba" domain with its two operators to the options. The
  * domain outlives every session that uses it (onnxruntime keeps the pointer), so it is never
