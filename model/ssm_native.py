@@ -107,7 +107,7 @@ def _library() -> ctypes.CDLL | str:
     lib.drivemamba_scan_fwd_strided.argtypes = [p, strides, p, strides] + [p] * 5 + [strides, p, i32, i32, p, strides]
     lib.drivemamba_scan_fwd_strided.argtypes += [i64] * 4 + [i32]
     lib.drivemamba_scan_fwd_strided.restype = i32
-    lib.drivemamba_causal_conv1d_silu.argtypes = [p, strides, p, p, i32, p] + [i64] * 4 + [i32]
+    lib.drivemamba_causal_conv1d_silu.argtypes = [p, strides, p, p, i32, p] + [i64] * 5 + [i32]
     lib.drivemamba_causal_conv1d_silu.restype = i32
     lib.drivemamba_scan_bwd.argtypes = [p] * 8 + [i32] + [p] * 10 + [i64] * 4 + [i32]
     lib.drivemamba_scan_bwd.restype = i32
@@ -282,8 +282,8 @@ def causal_conv1d_silu_rows(x: Tensor, weight: Tensor, bias: Tensor | None = Non
     out = torch.empty(batch, length, d)
     with torch.no_grad():
         status = _lib().drivemamba_causal_conv1d_silu(
-            _ptr(x), (ctypes.c_int64 * 3)(*x.stride()), _ptr(w), _ptr(b), int(reverse), _ptr(out), batch, length, d,
-            w.shape[1],
+            _ptr(x), (ctypes.c_int64 * 3)(*x.stride()), _ptr(w), _ptr(b), int(reverse), _ptr(out), d, batch, length,
+            d, w.shape[1],
             torch.get_num_threads(),
         )  # fmt: skip
     if status != 0:

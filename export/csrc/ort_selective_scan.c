@@ -23,6 +23,7 @@
 #include "../../model/csrc/selective_scan.h"
 
 #include <omp.h>
+#include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -105,6 +106,56 @@ static int scan_threads = 0; /* 0: OpenMP's default */
 /* The threads the scan runs on (the runtime sets its session's intra-op count). */
 void drivemamba_ort_set_threads(int threads) { scan_threads = threads > 0 ? threads : 0; }
 
+/* --- threads ------------------------------------------------------------------------------ */
+
+/* The kernels split their work over threads of this library's own, each running one slice of
+ * the channels with a single OpenMP thread, rather than over an OpenMP team: a team's workers
+ * spin for a while after every parallel region (GNU OpenMP's default, and the process's
+ * OpenMP is torch's, tuned for torch), and here they would spin on the cores that onnxruntime's
+ * next node runs on (nano: ~17 ms a frame). These threads end with their slice. */
+#define MAX_THREADS 64
+
+typedef struct {
+    int (*run)(const void *call, int64_t c0, int64_t c1); /* a kernel on channels [c0, c1) */
+    const void *call;
+    int64_t c0, c1;
+    int status;
+} slice;
+
+static void *run_slice(void *arg) {
+    slice *part = arg;
+    part->status = part->run(part->call, part->c0, part->c1);
+    return NULL;
+}
+
+/* run(call, c0, c1) over d channels in slices of whole 8-channel blocks, one thread a slice (the
+ * first on the caller's); a thread that cannot start runs its slice on the caller. 0 or the
+ * first failing slice's status. */
+static int over_channels(int (*run)(const void *, int64_t, int64_t), const void *call, int64_t d) {
+    int threads = scan_threads ? scan_threads : omp_get_max_threads();
+    const int64_t blocks = (d + VW - 1) / VW;
+    if (threads > MAX_THREADS) threads = MAX_THREADS;
+    if (threads > blocks) threads = (int)(blocks > 0 ? blocks : 1);
+    slice parts[MAX_THREADS];
+    pthread_t ids[MAX_THREADS];
+    int started[MAX_THREADS] = {0};
+    for (int i = 0; i < threads; ++i) {
+        const int64_t c0 = blocks * i / threads * VW, c1 = blocks * (i + 1) / threads * VW;
+        parts[i] = (slice){run, call, c0, c1 < d ? c1 : d, 0};
+    }
+    for (int i = 1; i < threads; ++i) started[i] = pthread_create(&ids[i], NULL, run_slice, &parts[i]) == 0;
+    run_slice(&parts[0]);
+    int status = parts[0].status;
+    for (int i = 1; i < threads; ++i) {
+        if (started[i])
+            pthread_join(ids[i], NULL);
+        else
+            run_slice(&parts[i]);
+        if (!status) status = parts[i].status;
+    }
+    return status;
+}
+
 /* --- the kernel --------------------------------------------------------------------------- */
 
 typedef struct {
@@ -143,6 +194,24 @@ static OrtStatus *tensor(const OrtApi *api, OrtKernelContext *context, size_t i,
     if (type != ELEMENT_FLOAT) return error(api, ORT_INVALID_ARGUMENT, "drivemamba operator: inputs must be float32");
     if (count != rank) return error(api, ORT_INVALID_ARGUMENT, "drivemamba operator: an input has the wrong rank");
     return GetTensorMutableData(api)((OrtValue *)value, (void **)data);
+}
+
+/* One scan node's inputs, for its channel slices. */
+typedef struct {
+    const float **in; /* u, delta, A (unused: the padded copy below), B, C, D, z, delta_bias */
+    const float *A, *B, *C;
+    float *out;
+    int softplus, reverse;
+    int64_t batch, d, L, Np, strides[3];
+} scan_call;
+
+static int scan_slice(const void *arg, int64_t c0, int64_t c1) {
+    const scan_call *s = arg;
+    const float *const *in = s->in;
+    const int64_t *st = s->strides, c = c0 * st[2]; /* where channel c0 starts in u, delta, z, out */
+    return drivemamba_scan_fwd_strided(in[0] + c, st, in[1] + c, st, s->A + c0 * s->Np, s->B, s->C, in[5] + c0,
+                                       in[6] + c, st, in[7] + c0, s->softplus, s->reverse, s->out + c, st, s->batch,
+                                       c1 - c0, s->L, s->Np, 1);
 }
 
 static OrtStatus *compute(void *op_kernel, OrtKernelContext *context) {
@@ -191,16 +260,10 @@ static OrtStatus *compute(void *op_kernel, OrtKernelContext *context) {
                 }
         B = Bp, C = Cp;
     }
-    const int threads = scan_threads ? scan_threads : omp_get_max_threads();
-    int failed;
-    if (rows) {
-        const int64_t strides[3] = {L * d, d, 1}; /* (batch, step, channel) of every [batch, L, d] */
-        failed = drivemamba_scan_fwd_strided(in[0], strides, in[1], strides, A, B, C, in[5], in[6], strides, in[7],
-                                             k->softplus, (int)k->reverse, out, strides, batch, d, L, Np, threads);
-    } else {
-        failed = drivemamba_scan_fwd(in[0], in[1], A, B, C, in[5], in[6], in[7], k->softplus, out, NULL, batch, d,
-                                     L, Np, threads);
-    }
+    /* (batch, step, channel) strides of u, delta, z and out, in either layout */
+    const scan_call call = {in, A, B, C, out, k->softplus, (int)k->reverse, batch, d, L, Np,
+                            {rows ? L * d : d * L, rows ? d : 1, rows ? 1 : L}};
+    const int failed = over_channels(scan_slice, &call, d);
     free(A);
     return failed ? error(api, ORT_FAIL, "SelectiveScan: the scan kernel failed") : NULL;
 }
@@ -258,6 +321,21 @@ static const OrtCustomOp selective_scan_op = FLOAT_OP(op_name, input_count, crea
 /* --- drivemamba::CausalConv1dSiLU: x [batch, L, d], weight [d, 1, K], bias [d] -> [batch, L, d];
  * attribute reverse (0 or 1): over the time-reversed sequence --------------------------------- */
 
+/* One convolution node's inputs, for its channel slices. */
+typedef struct {
+    const float *x, *w, *bias;
+    float *out;
+    int reverse;
+    int64_t batch, L, d, K;
+} conv_call;
+
+static int conv_slice(const void *arg, int64_t c0, int64_t c1) {
+    const conv_call *s = arg;
+    const int64_t strides[3] = {s->L * s->d, s->d, 1};
+    return drivemamba_causal_conv1d_silu(s->x + c0, strides, s->w + c0 * s->K, s->bias + c0, s->reverse, s->out + c0,
+                                         s->d, s->batch, s->L, c1 - c0, s->K, 1);
+}
+
 static OrtStatus *compute_conv(void *op_kernel, OrtKernelContext *context) {
     const kernel *k = op_kernel;
     const OrtApi *api = k->api;
@@ -277,9 +355,8 @@ static OrtStatus *compute_conv(void *op_kernel, OrtKernelContext *context) {
     float *out = NULL;
     TRY(GetTensorMutableData(api)(output, (void **)&out));
     if (batch * L * d == 0) return NULL;
-    const int64_t strides[3] = {L * d, d, 1};
-    const int threads = scan_threads ? scan_threads : omp_get_max_threads();
-    const int failed = drivemamba_causal_conv1d_silu(x, strides, w, bias, (int)k->reverse, out, batch, L, d, K, threads);
+    const conv_call call = {x, w, bias, out, (int)k->reverse, batch, L, d, K};
+    const int failed = over_channels(conv_slice, &call, d);
     return failed ? error(api, ORT_FAIL, "CausalConv1dSiLU: the kernel failed") : NULL;
 }
 

@@ -627,7 +627,8 @@ int drivemamba_scan_bwd(const float *u, const float *delta, const float *A, cons
 }
 
 /* Mamba's causal depthwise convolution and its SiLU, on [batch, L, d] rows (element (b, t, c) of
- * x at x[b * sx[0] + t * sx[1] + c * sx[2]]; out contiguous [batch, L, d]):
+ * x at x[b * sx[0] + t * sx[1] + c * sx[2]]; of out at out[(b * L + t) * out_row + c], so that a
+ * caller can hand out slices of the channels):
  *
  *     out[b, t, c] = silu(bias[c] + sum_k w[c, k] * x[b, t - (K - 1) + k, c])   (x = 0 before t = 0)
  *
@@ -637,7 +638,8 @@ int drivemamba_scan_bwd(const float *u, const float *delta, const float *A, cons
  * (sx[2] = 1), 8 channels to a vector; threads split the steps.
  * bias may be NULL. Returns 1 for K outside [1, 16], 2 out of memory. */
 int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float *w, const float *bias, int reverse,
-                                  float *out, int64_t batch, int64_t L, int64_t d, int64_t K, int n_threads) {
+                                  float *out, int64_t out_row, int64_t batch, int64_t L, int64_t d, int64_t K,
+                                  int n_threads) {
     if (K < 1 || K > 16) return 1;
     const int64_t vec_end = sx[2] == 1 ? d / VW * VW : 0; /* channels done 8 at a time */
     float *wt = malloc(sizeof(float) * (size_t)(K * (d > 0 ? d : 1))); /* w as [K, d]: tap k's 8 weights adjacent */
@@ -650,7 +652,7 @@ int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float
         /* reversed: step t of the reversed sequence is step L - 1 - t */
         const int64_t st = reverse ? -sx[1] : sx[1];
         const float *xb = x + b * sx[0] + (reverse ? (L - 1) * sx[1] : 0);
-        float *o = out + (b * L + (reverse ? L - 1 - t : t)) * d;
+        float *o = out + (b * L + (reverse ? L - 1 - t : t)) * out_row;
         for (int64_t c = 0; c < vec_end; c += VW) {
             vf acc = splat(0.0f);
             if (bias) acc = load(bias + c);

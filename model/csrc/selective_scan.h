@@ -26,6 +26,7 @@ int drivemamba_scan_bwd(const float *u, const float *delta, const float *A, cons
                         int64_t L, int64_t N, int n_threads);
 
 int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float *w, const float *bias, int reverse,
-                                  float *out, int64_t batch, int64_t L, int64_t d, int64_t K, int n_threads);
+                                  float *out, int64_t out_row, int64_t batch, int64_t L, int64_t d, int64_t K,
+                                  int n_threads);
 
 #endif
