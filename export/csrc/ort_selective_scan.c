@@ -5,9 +5,10 @@
  * RegisterCustomOps, which adds the operator's domain to the session options. The kernel reads
  * the node's eight inputs in place (u, delta, z [batch, d, L]; A [d, N]; B, C [batch, N, L];
  * D, delta_bias [d]; attribute delta_softplus; with attribute layout = 1, u, delta, z and the
- * output are [batch, L, d] and B, C [batch, L, N], and reverse = 1 runs from the last step back), lays B and C out as [batch, L, N] with N padded
- * to a multiple of 8 where they are not already (the layout of ../../model/csrc/selective_scan.c,
- * linked into the same library), and writes the output straight into onnxruntime's buffer.
+ * output are [batch, L, d] and B, C [batch, L, N], and reverse = 1 runs from the last step back),
+ * lays B and C out as [batch, L, N] with N padded to a multiple of 8 where they are not already
+ * (the layout of ../../model/csrc/selective_scan.c, linked into the same library), and writes
+ * the output straight into onnxruntime's buffer, on threads of this library's own (below).
  *
  * The ABI is declared here, not included: onnxruntime's Python wheel ships no C headers. Only
  * what this file uses is declared, at the positions onnxruntime's C API fixes for good (its
