@@ -338,10 +338,6 @@ def selective_scan_rows(
     about as much as its x_proj in torch and several Transpose nodes per scan in onnxruntime.
     The other backends, and ``native`` under autograd, run ``selective_scan`` on transposed views.
     """
-
-    def channels_first(t: Tensor | None) -> Tensor | None:
-        return None if t is None else t.transpose(1, 2)
-
     _check_shapes(u, delta, A, B, C, D, z, delta_bias, rows=True)
     if backend == "auto":
         backend = _auto_backend(u)
@@ -358,8 +354,8 @@ def selective_scan_rows(
             raise ValueError("the fused_op backend needs D, z and delta_bias")
         return fused_scan.selective_scan_rows_op(*inputs, delta_softplus, reverse)
 
-    def prepare(t: Tensor | None) -> Tensor | None:
-        return None if t is None else channels_first(t.flip(1) if reverse else t)
+    def prepare(t: Tensor | None) -> Tensor | None:  # mamba's layout, in scan order
+        return None if t is None else (t.flip(1) if reverse else t).transpose(1, 2)
 
     u, delta, B, C, z = map(prepare, (u, delta, B, C, z))
     out = selective_scan(u, delta, A, B, C, D, z, delta_bias, delta_softplus, backend).transpose(1, 2)

@@ -198,26 +198,23 @@ def selective_scan_native(
     delta_softplus: bool = False,
 ) -> Tensor:
     """``selective_scan`` on the C kernels (CPU tensors; computed in float32)."""
-    if u.device.type != "cpu":
-        raise RuntimeError("the native selective scan runs on CPU tensors only")
-    if A.shape[1] > MAX_STATE:
-        raise ValueError(f"the native selective scan supports N <= {MAX_STATE}, got {A.shape[1]}")
 
     def f32(t: Tensor | None) -> Tensor | None:
         return None if t is None else t.float().contiguous()
 
-    A, B, C = A.float(), B.float().transpose(1, 2), C.float().transpose(1, 2)  # B, C: [batch, L, N]
-    pad = -A.shape[1] % VECTOR_WIDTH
-    if pad:  # a padded state starts at 0, never decays (A = 0), never receives or gives (B = C = 0)
-        A, B, C = F.pad(A, (0, pad)), F.pad(B, (0, pad)), F.pad(C, (0, pad))
-    out = _NativeScan.apply(f32(u), f32(delta), f32(A), f32(B), f32(C), f32(D), f32(z), f32(delta_bias), delta_softplus)
+    A, B, C = _kernel_state_inputs(u, A, B.transpose(1, 2), C.transpose(1, 2))  # B, C: [batch, L, N]
+    out = _NativeScan.apply(f32(u), f32(delta), A, B, C, f32(D), f32(z), f32(delta_bias), delta_softplus)
     return out.to(u.dtype)
 
 
-def _kernel_state_inputs(A: Tensor, B: Tensor, C: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _kernel_state_inputs(u: Tensor, A: Tensor, B: Tensor, C: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """A [d, N] and B, C [batch, L, N] as the kernel reads them: float32, contiguous, N padded
     with zeros to a multiple of 8 (a padded state starts at 0, never decays, never receives or
-    gives)."""
+    gives). Refuses what the kernel cannot run: tensors off the CPU, N above MAX_STATE."""
+    if u.device.type != "cpu":
+        raise RuntimeError("the native selective scan runs on CPU tensors only")
+    if A.shape[1] > MAX_STATE:
+        raise ValueError(f"the native selective scan supports N <= {MAX_STATE}, got {A.shape[1]}")
     pad = -A.shape[1] % VECTOR_WIDTH
     A, B, C = A.float(), B.float(), C.float()
     if pad:
@@ -240,14 +237,10 @@ def selective_scan_native_rows(
     """``ssm.selective_scan_rows`` on the C kernel, forward only: u, delta, z [batch, L, d] in any
     strides (read where they lie), B, C [batch, L, N]; returns a contiguous [batch, L, d]. With
     ``reverse`` the recurrence runs from the last step to the first."""
-    if u.device.type != "cpu":
-        raise RuntimeError("the native selective scan runs on CPU tensors only")
-    if A.shape[1] > MAX_STATE:
-        raise ValueError(f"the native selective scan supports N <= {MAX_STATE}, got {A.shape[1]}")
+    A, B, C = _kernel_state_inputs(u, A, B, C)
     batch, length, d = u.shape
     u, delta = u.float(), delta.float()
     z = None if z is None else z.float()
-    A, B, C = _kernel_state_inputs(A, B, C)
     D = None if D is None else D.float().contiguous()
     delta_bias = None if delta_bias is None else delta_bias.float().contiguous()
     out = torch.empty(batch, length, d)

@@ -218,6 +218,20 @@ static inline __attribute__((always_inline)) void channel_fwd(
     for (; t < L; ++t) out[t] *= o->z[t] * vsigmoid(splat(o->z[t]))[0];
 }
 
+/* One channel's forward from its delta: dt (into the dt scratch row), the clamp check, and
+ * channel_fwd with constant V and clamp for the common shapes, so that their loops unroll. */
+static void channel_forward(const float *u, const float *delta, const float *A, const float *B, const float *C,
+                            const options *o, float *out, float *ypre, int64_t L, int V, float *dt) {
+    channel_dt(delta, o, L, dt, NULL);
+    const int clamp = needs_clamp(A, (int64_t)V * VW, dt, L);
+    if (V == 2 && !clamp)
+        channel_fwd(u, dt, A, B, C, o, out, ypre, L, 2, 0);
+    else if (V == 2)
+        channel_fwd(u, dt, A, B, C, o, out, ypre, L, 2, 1);
+    else
+        channel_fwd(u, dt, A, B, C, o, out, ypre, L, V, 1);
+}
+
 /* bias, D, z may be NULL; ypre may be NULL (else [batch, d, L], written when z is given). */
 int drivemamba_scan_fwd(const float *u, const float *delta, const float *A, const float *B, const float *C,
                         const float *D, const float *z, const float *bias, int softplus, float *out,
@@ -238,16 +252,8 @@ int drivemamba_scan_fwd(const float *u, const float *delta, const float *A, cons
             if (!dt) continue;
             const int64_t b = bc / d, c = bc % d, o = bc * L, bo = b * L * N;
             const options opt = {bias, D, z ? z + o : NULL, softplus, c};
-            channel_dt(delta + o, &opt, L, dt, NULL);
-            float *yp = ypre ? ypre + o : NULL;
-            const int clamp = needs_clamp(A + c * N, N, dt, L);
-            /* constant V and clamp for the common shapes, so that their loops unroll */
-            if (V == 2 && !clamp)
-                channel_fwd(u + o, dt, A + c * N, B + bo, C + bo, &opt, out + o, yp, L, 2, 0);
-            else if (V == 2)
-                channel_fwd(u + o, dt, A + c * N, B + bo, C + bo, &opt, out + o, yp, L, 2, 1);
-            else
-                channel_fwd(u + o, dt, A + c * N, B + bo, C + bo, &opt, out + o, yp, L, V, 1);
+            channel_forward(u + o, delta + o, A + c * N, B + bo, C + bo, &opt, out + o, ypre ? ypre + o : NULL, L, V,
+                            dt);
         }
         free(dt);
         leave_ftz(csr);
@@ -425,16 +431,9 @@ static int scan_fwd_strided(const float *u, const int64_t *su, const float *delt
             for (int64_t k = 0; k < width; ++k) {
                 const int64_t c = c0 + k, bo = b * L * N;
                 const options opt = {bias, D, z ? z_rows + k * z_rs : NULL, softplus, c};
-                channel_dt(delta_rows + k * delta_rs, &opt, L, dt, NULL);
-                const int clamp = needs_clamp(A + c * N, N, dt, L);
-                const float *uk = u_rows + k * u_rs;
                 float *o = in_place ? out_base + k * sout[2] : out8 + k * L;
-                if (V == 2 && !clamp)
-                    channel_fwd(uk, dt, A + c * N, B + bo, C + bo, &opt, o, NULL, L, 2, 0);
-                else if (V == 2)
-                    channel_fwd(uk, dt, A + c * N, B + bo, C + bo, &opt, o, NULL, L, 2, 1);
-                else
-                    channel_fwd(uk, dt, A + c * N, B + bo, C + bo, &opt, o, NULL, L, V, 1);
+                channel_forward(u_rows + k * u_rs, delta_rows + k * delta_rs, A + c * N, B + bo, C + bo, &opt, o,
+                                NULL, L, V, dt);
             }
             if (!in_place) block_rows(out_base, sout[1], sout[2], width, L, out8, 0);
         }
@@ -646,11 +645,10 @@ int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float
     if (!wt) return 2;
     for (int64_t c = 0; c < d; ++c)
         for (int64_t k = 0; k < K; ++k) wt[k * d + c] = w[c * K + k];
+    const int64_t st = reverse ? -sx[1] : sx[1]; /* reversed: step t of the reversed sequence is L - 1 - t */
 #pragma omp parallel for schedule(static) num_threads(n_threads)
     for (int64_t bt = 0; bt < batch * L; ++bt) {
         const int64_t b = bt / L, t = bt % L;
-        /* reversed: step t of the reversed sequence is step L - 1 - t */
-        const int64_t st = reverse ? -sx[1] : sx[1];
         const float *xb = x + b * sx[0] + (reverse ? (L - 1) * sx[1] : 0);
         float *o = out + (b * L + (reverse ? L - 1 - t : t)) * out_row;
         for (int64_t c = 0; c < vec_end; c += VW) {
