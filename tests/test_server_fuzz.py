@@ -118,7 +118,10 @@ def test_frames_with_extreme_but_valid_values_are_answered(client, step, transla
     pose = np.eye(4)
     pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
     pose[:3, 3] = translation
-    meta = {"timestamp": last + step, "ego_to_global": pose.tolist(), "can_bus": can_bus, "command": command}
+    # The stream's clock runs on across examples; once it is large, last + 1e-9 rounds back to last
+    # (float64), which the server rightly refuses as out of order: take the next later float then.
+    timestamp = max(last + step, math.nextafter(last, math.inf))
+    meta = {"timestamp": timestamp, "ego_to_global": pose.tolist(), "can_bus": can_bus, "command": command}
     files = {c.name: (f"{c.name}.png", PNG, "image/png") for c in CAMERAS} | {"meta": (None, json.dumps(meta))}
     response = client.post("/v1/streams/fz/frames", files=files, params={"top_k": 2})
     assert_sound(response)
