@@ -111,6 +111,8 @@ def _library() -> ctypes.CDLL | str:
     lib.drivemamba_causal_conv1d_silu.restype = i32
     lib.drivemamba_scan_bwd.argtypes = [p] * 8 + [i32] + [p] * 10 + [i64] * 4 + [i32]
     lib.drivemamba_scan_bwd.restype = i32
+    lib.drivemamba_state_to_steps.argtypes = [p, p] + [i64] * 4 + [i32]
+    lib.drivemamba_state_to_steps.restype = i32
     return lib
 
 
@@ -202,24 +204,48 @@ def selective_scan_native(
     def f32(t: Tensor | None) -> Tensor | None:
         return None if t is None else t.float().contiguous()
 
-    A, B, C = _kernel_state_inputs(u, A, B.transpose(1, 2), C.transpose(1, 2))  # B, C: [batch, L, N]
+    tensors = (u, delta, A, B, C, D, z, delta_bias)
+    if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors):
+        A, B, C = _kernel_state_inputs(u, A, B.transpose(1, 2), C.transpose(1, 2))  # B, C: [batch, L, N]
+    else:  # no gradient through the re-layout: the kernel's own, faster one
+        n = A.shape[1]
+        A, B, C = _kernel_A(u, A), _steps_layout(B, n), _steps_layout(C, n)
     out = _NativeScan.apply(f32(u), f32(delta), A, B, C, f32(D), f32(z), f32(delta_bias), delta_softplus)
     return out.to(u.dtype)
+
+
+def _steps_layout(x: Tensor, n: int) -> Tensor:
+    """B or C [batch, N, L] -> the kernel's [batch, L, N padded to a multiple of 8], float32."""
+    x = x.float().contiguous()
+    batch, _, length = x.shape
+    out = torch.empty(batch, length, n + (-n % VECTOR_WIDTH))
+    status = _lib().drivemamba_state_to_steps(
+        _ptr(x), _ptr(out), batch, n, length, out.shape[2], torch.get_num_threads()
+    )
+    if status != 0:
+        raise RuntimeError(f"native state re-layout failed (status {status})")
+    return out
 
 
 def _kernel_state_inputs(u: Tensor, A: Tensor, B: Tensor, C: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """A [d, N] and B, C [batch, L, N] as the kernel reads them: float32, contiguous, N padded
     with zeros to a multiple of 8 (a padded state starts at 0, never decays, never receives or
     gives). Refuses what the kernel cannot run: tensors off the CPU, N above MAX_STATE."""
+    pad = -A.shape[1] % VECTOR_WIDTH
+    A, B, C = _kernel_A(u, A), B.float(), C.float()
+    if pad:
+        B, C = F.pad(B, (0, pad)), F.pad(C, (0, pad))
+    return A, B.contiguous(), C.contiguous()
+
+
+def _kernel_A(u: Tensor, A: Tensor) -> Tensor:
+    """A [d, N] float32, contiguous, N padded with zeros (see ``_kernel_state_inputs``), after the
+    checks of what the kernel cannot run."""
     if u.device.type != "cpu":
         raise RuntimeError("the native selective scan runs on CPU tensors only")
     if A.shape[1] > MAX_STATE:
         raise ValueError(f"the native selective scan supports N <= {MAX_STATE}, got {A.shape[1]}")
-    pad = -A.shape[1] % VECTOR_WIDTH
-    A, B, C = A.float(), B.float(), C.float()
-    if pad:
-        A, B, C = F.pad(A, (0, pad)), F.pad(B, (0, pad)), F.pad(C, (0, pad))
-    return A.contiguous(), B.contiguous(), C.contiguous()
+    return F.pad(A.float(), (0, -A.shape[1] % VECTOR_WIDTH)).contiguous()
 
 
 def selective_scan_native_rows(

@@ -237,3 +237,13 @@ def test_native_kernel_is_cached_and_rebuilt_in_a_fresh_cache(tmp_path):
         out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
         assert out.stdout.strip() == "True"
     assert len(list((tmp_path / "native").glob("selective_scan-*.so"))) == 1
+
+
+@pytest.mark.parametrize("shape", [(2, 5, 19), (1, 16, 64), (3, 8, 7), (1, 24, 8)])
+def test_the_kernels_relayout_of_b_and_c_is_a_padded_transpose(shape):
+    from drivemamba.model import ssm_native
+
+    x = torch.randn(*shape)
+    n = shape[1]
+    expected = torch.nn.functional.pad(x.transpose(1, 2), (0, -n % 8))
+    assert torch.equal(ssm_native._steps_layout(x, n), expected)

@@ -14,9 +14,9 @@
  *
  * Speed: one pass over time per channel. The state x (N floats) stays in registers as vectors of
  * 8 floats (GCC/Clang vector extensions: AVX on x86-64 with -march=native, NEON pairs on ARM);
- * exponentials are computed on whole vectors by branch-free arithmetic (vexp2); the per-step
- * elementwise work (softplus, gate) runs in vectorised passes over a channel's time steps before
- * and after the recurrence; OpenMP threads split the channels. Denormals are flushed to zero
+ * exponentials are computed on whole vectors by branch-free arithmetic (vexp2); the softplus
+ * runs in a vectorised pass over a channel's time steps before the recurrence (inside it, it cost
+ * 10% more), D and the gate in one after it; OpenMP threads split the channels. Denormals are flushed to zero
  * inside the kernels: a decaying state would otherwise crawl through the slow denormal path. The
  * vector code is written out because GCC does not vectorise the scalar form (the clamps inside
  * an exp become branches).
@@ -113,30 +113,32 @@ static inline __attribute__((always_inline)) vf decay(vf a, float dt, int clamp)
     return clamp ? vexp2(a * dt) : vexp2_in_range(a * dt);
 }
 
-/* Whether some |A log2(e) * dt| over a channel can leave [-125, 125]. */
-static int needs_clamp(const float *A, int64_t N, const float *dt, int64_t L) {
-    float a_max = 0.0f, dt_max = 0.0f;
+/* Whether some |A log2(e) * dt| over a channel can leave [-125, 125], given the channel's
+ * largest |dt| (channel_dt's result; NaN if a dt is). */
+static int needs_clamp(const float *A, int64_t N, float dt_max) {
+    float a_max = 0.0f;
     for (int64_t n = 0; n < N; ++n) a_max = A[n] > a_max ? A[n] : (-A[n] > a_max ? -A[n] : a_max);
-    for (int64_t t = 0; t < L; ++t) dt_max = dt[t] > dt_max ? dt[t] : (-dt[t] > dt_max ? -dt[t] : dt_max);
     return !(a_max * LOG2E * dt_max <= 125.0f); /* also true for NaN */
 }
 
 /* sigmoid(x) = 1 / (1 + e^-x); the clamp inside vexp2 keeps it in [0, 1]. */
 static inline vf vsigmoid(vf x) { return vrecip(1.0f + vexp2(x * -LOG2E)); }
 
-/* softplus(x) = max(x, 0) + log1p(e^-|x|). With e = e^-|x| in (0, 1] and s = e / (2 + e) in
- * (0, 1/3], log1p(e) = 2 atanh(s) = 2 (s + s^3/3 + ... + s^11/11), truncation below 1e-7; s is
- * formed from e directly, so small e keep their precision. */
+/* softplus(x) = max(x, 0) + log1p(e^-|x|). With e = e^-|x| in (0, 1], log1p(e) = e (1 + e q(e)),
+ * q of degree 5 fitted (least squares reweighted towards the minimax) for relative error:
+ * 1.6e-6 in float32, below vexp2's 3.0e-6, so softplus is within ~4.5e-6 of libm's. The factor e
+ * keeps small e precise; -|x| <= 0 needs only vexp2's lower clamp (a NaN still takes it); no
+ * division. (It replaced a series in e / (2 + e), which needed a reciprocal and three more
+ * multiplies: 4% of the whole scan at d = 512.) */
 static inline vf vsoftplus(vf x) {
-    const vf e = vexp2(vmin(x, -x) * LOG2E);
-    const vf s = e * vrecip(2.0f + e), s2 = s * s;
-    vf p = splat(1.0f / 11.0f);
-    p = p * s2 + 1.0f / 9.0f;
-    p = p * s2 + 1.0f / 7.0f;
-    p = p * s2 + 1.0f / 5.0f;
-    p = p * s2 + 1.0f / 3.0f;
-    p = p * s2 + 1.0f;
-    return vmax(x, splat(0.0f)) + 2.0f * s * p;
+    const vf e = vexp2_in_range(vmax(vmin(x, -x) * LOG2E, splat(-125.0f)));
+    vf q = splat(1.45886485e-02f);
+    q = q * e - 6.78529367e-02f;
+    q = q * e + 1.51030853e-01f;
+    q = q * e - 2.36115828e-01f;
+    q = q * e + 3.31404954e-01f;
+    q = q * e - 4.99907494e-01f;
+    return vmax(x, splat(0.0f)) + (q * e + 1.0f) * e;
 }
 
 static inline unsigned int enter_ftz(void) {
@@ -165,25 +167,37 @@ typedef struct {
 } options;
 
 /* dt for a channel's L steps into dt_out (vectorised over time; a scalar tail). With the
- * softplus, also its derivative sigmoid(delta + bias) into slope (when slope is not NULL). */
-static void channel_dt(const float *delta, const options *o, int64_t L, float *dt_out, float *slope) {
+ * softplus, also its derivative sigmoid(delta + bias) into slope (when slope is not NULL).
+ * Returns the largest |dt|, NaN if some dt is NaN, for needs_clamp (found here, on the vectors
+ * as they are made: a scalar pass of its own took 5% of the forward). */
+static float channel_dt(const float *delta, const options *o, int64_t L, float *dt_out, float *slope) {
     const float bias = o->bias ? o->bias[o->c] : 0.0f;
+    vf largest = splat(0.0f), nan_probe = splat(0.0f); /* dt * 0 is NaN for a NaN (or infinite) dt */
     int64_t t = 0;
     for (; t + VW <= L; t += VW) {
-        const vf v = load(delta + t) + bias;
-        store(dt_out + t, o->softplus ? vsoftplus(v) : v);
+        const vf v = load(delta + t) + bias, dt = o->softplus ? vsoftplus(v) : v;
+        store(dt_out + t, dt);
+        largest = vmax(largest, o->softplus ? dt : vmax(dt, -dt)); /* softplus is >= 0 */
+        nan_probe += dt * 0.0f;
         if (slope) store(slope + t, o->softplus ? vsigmoid(v) : splat(1.0f));
     }
+    float dt_max = hsum(nan_probe);
+    for (int k = 0; k < VW; ++k) dt_max = largest[k] > dt_max ? largest[k] : dt_max; /* keeps a NaN */
     for (; t < L; ++t) { /* the tail, through one padded vector */
         const vf v = splat(delta[t] + bias);
         dt_out[t] = o->softplus ? vsoftplus(v)[0] : v[0];
+        const float magnitude = dt_out[t] < 0.0f ? -dt_out[t] : dt_out[t];
+        dt_max = magnitude > dt_max || magnitude != magnitude ? magnitude : dt_max;
         if (slope) slope[t] = o->softplus ? vsigmoid(v)[0] : 1.0f;
     }
+    return dt_max;
 }
 
-/* One channel forward: the recurrence, then D and the gate. ypre (if not NULL) receives y before
- * the gate, which the backward pass needs when z is given. Inlined with a constant number of
- * state vectors V = N / 8 where the caller knows it, so the loops over the state unroll. */
+/* One channel forward: the recurrence, then D and the gate in one pass. ypre (if not NULL)
+ * receives y + D u before the gate, which the backward pass needs when z is given. Inlined with
+ * a constant number of state vectors V = N / 8 where the caller knows it, so the loops over the
+ * state unroll. (Applying D and the gate to each 8 outputs inside the recurrence, as they are
+ * stored, measured 2% slower.) */
 static inline __attribute__((always_inline)) void channel_fwd(
     const float *restrict u, const float *restrict dt, const float *restrict A, const float *restrict B,
     const float *restrict C, const options *o, float *restrict out, float *restrict ypre, int64_t L, int V,
@@ -207,23 +221,30 @@ static inline __attribute__((always_inline)) void channel_fwd(
     }
     for (int64_t t = L - L % VW; t < L; ++t) out[t] = hsum(acc[t % VW]);
     const float D = o->D ? o->D[o->c] : 0.0f;
-    for (int64_t t = 0; t < L; ++t) out[t] += D * u[t];
-    if (!o->z) return;
-    if (ypre) memcpy(ypre, out, sizeof(float) * (size_t)L);
+    const float *z = o->z;
     int64_t t = 0;
     for (; t + VW <= L; t += VW) {
-        const vf z = load(o->z + t);
-        store(out + t, load(out + t) * z * vsigmoid(z));
+        const vf y = load(out + t) + D * load(u + t);
+        if (ypre) store(ypre + t, y);
+        if (!z) {
+            store(out + t, y);
+            continue;
+        }
+        const vf zt = load(z + t);
+        store(out + t, y * zt * vsigmoid(zt));
     }
-    for (; t < L; ++t) out[t] *= o->z[t] * vsigmoid(splat(o->z[t]))[0];
+    for (; t < L; ++t) {
+        out[t] += D * u[t];
+        if (ypre) ypre[t] = out[t];
+        if (z) out[t] *= z[t] * vsigmoid(splat(z[t]))[0];
+    }
 }
 
 /* One channel's forward from its delta: dt (into the dt scratch row), the clamp check, and
  * channel_fwd with constant V and clamp for the common shapes, so that their loops unroll. */
 static void channel_forward(const float *u, const float *delta, const float *A, const float *B, const float *C,
                             const options *o, float *out, float *ypre, int64_t L, int V, float *dt) {
-    channel_dt(delta, o, L, dt, NULL);
-    const int clamp = needs_clamp(A, (int64_t)V * VW, dt, L);
+    const int clamp = needs_clamp(A, (int64_t)V * VW, channel_dt(delta, o, L, dt, NULL));
     if (V == 2 && !clamp)
         channel_fwd(u, dt, A, B, C, o, out, ypre, L, 2, 0);
     else if (V == 2)
@@ -305,6 +326,35 @@ static void block_rows(float *x, int64_t st, int64_t sc, int64_t width, int64_t 
             else
                 x[t * st + k * sc] = row[k * L + t];
         }
+}
+
+/* B or C from mamba's [batch, N, L] to the kernels' [batch, L, Np] (Np >= N; states N..Np-1
+ * zero), 8 x 8 blocks at a time through register transposes, blocks split over the threads.
+ * torch's own copy of the transposed view took ~2% of a d = 512 forward. */
+int drivemamba_state_to_steps(const float *x, float *out, int64_t batch, int64_t N, int64_t L, int64_t Np,
+                              int n_threads) {
+    if (Np < N || Np % VW != 0) return 1;
+    const int64_t steps = (L + VW - 1) / VW, groups = Np / VW;
+#pragma omp parallel for num_threads(n_threads) schedule(static) collapse(2)
+    for (int64_t b = 0; b < batch; ++b)
+        for (int64_t k = 0; k < steps; ++k) {
+            const int64_t t0 = k * VW;
+            const float *src = x + b * N * L;
+            float *dst = out + b * L * Np;
+            for (int64_t g = 0; g < groups; ++g) {
+                const int64_t n0 = g * VW;
+                if (t0 + VW <= L && n0 + VW <= N) {
+                    vf r[VW];
+                    for (int i = 0; i < VW; ++i) r[i] = load(src + (n0 + i) * L + t0);
+                    transpose8(r);
+                    for (int i = 0; i < VW; ++i) store(dst + (t0 + i) * Np + n0, r[i]);
+                    continue;
+                }
+                for (int64_t t = t0; t < t0 + VW && t < L; ++t) /* edges: element by element */
+                    for (int64_t n = n0; n < n0 + VW; ++n) dst[t * Np + n] = n < N ? src[n * L + t] : 0.0f;
+            }
+        }
+    return 0;
 }
 
 /* The forward of 8 adjacent channels of one batch row in the rows layout, one channel to a

@@ -25,6 +25,9 @@ int drivemamba_scan_bwd(const float *u, const float *delta, const float *A, cons
                         float *dC_parts, float *dD, float *dz, float *dbias, int64_t batch, int64_t d,
                         int64_t L, int64_t N, int n_threads);
 
+int drivemamba_state_to_steps(const float *x, float *out, int64_t batch, int64_t N, int64_t L, int64_t Np,
+                              int n_threads);
+
 int drivemamba_causal_conv1d_silu(const float *x, const int64_t *sx, const float *w, const float *bias, int reverse,
                                   float *out, int64_t out_row, int64_t batch, int64_t L, int64_t d, int64_t K,
                                   int n_threads);
