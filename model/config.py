@@ -32,6 +32,9 @@ CAN_BUS_FIELDS = ("speed", "velocity_x", "velocity_y", "accel_x", "accel_y", "ya
 # Spatial scan choices (the rows of the paper's scan table) and temporal ones.
 SPATIAL_SCANS = ("horizontal", "vertical", "horizontal_vertical", "ego_l2g", "trajectory_l2g", "hybrid")
 TEMPORAL_SCANS = ("spatial_first", "temporal_first")
+# How the agent queries start: "learned" (the paper: learnable embeddings and reference points)
+# or "proposals" (chosen from the sensor tokens by a dense head; drivemamba.model.agent_proposals).
+AGENT_QUERY_INITS = ("learned", "proposals")
 BACKBONES = ("resnet18", "resnet34", "resnet50", "resnet101", "vim_b16", "vit_l16")
 
 
@@ -53,6 +56,7 @@ class DriveMambaConfig:
     ffn_ratio: int = 4  # feed-forward width / C after each block's layers (0: none)
     # task tokens
     num_agent_queries: int = 900
+    agent_query_init: str = "learned"
     num_map_instances: int = 125
     map_points: int = 20  # point-level map queries per instance
     num_waypoints: int = 6  # planning steps (and waypoint tokens), 0.5 s apart
@@ -98,6 +102,13 @@ class DriveMambaConfig:
             raise ValueError(f"backbone must be one of {BACKBONES} or 'timm:<model name>', got {self.backbone!r}")
         if self.image_height % 32 or self.image_width % 32:
             raise ValueError("image height and width must be multiples of 32")
+        if self.agent_query_init not in AGENT_QUERY_INITS:
+            raise ValueError(f"agent_query_init must be one of {AGENT_QUERY_INITS}, got {self.agent_query_init!r}")
+        if self.agent_query_init == "proposals" and self.num_agent_queries > self.num_sensor_tokens:
+            raise ValueError(
+                f"agent_query_init='proposals' chooses {self.num_agent_queries} agent queries from "
+                f"{self.num_sensor_tokens} sensor tokens: use fewer queries or more tokens"
+            )
         if self.memory_topk > self.num_agent_queries:
             raise ValueError("memory_topk cannot exceed num_agent_queries")
 
@@ -157,7 +168,9 @@ VARIANTS: dict[str, dict] = {
     "base": dict(num_layers=6, embed_dim=512, backbone="vim_b16", image_height=384, image_width=1056),
     "large": dict(num_layers=12, embed_dim=768, backbone="vit_l16", image_height=512, image_width=1408),
     # nano: the embedded default; MobileNetV3-Small keeps the backbone ~13x cheaper than
-    # ResNet-18 on the CPU and the whole model a few MB.
+    # ResNet-18 on the CPU and the whole model a few MB. The CPU-sized variants choose their
+    # agent queries from the sensor tokens: learned queries did not learn to detect within a
+    # CPU's training budget (drivemamba.model.agent_proposals).
     "nano": dict(
         num_layers=2,
         embed_dim=128,
@@ -165,6 +178,7 @@ VARIANTS: dict[str, dict] = {
         image_height=128,
         image_width=352,
         num_agent_queries=300,
+        agent_query_init="proposals",
         num_map_instances=30,
         map_points=20,
         memory_frames=4,
@@ -178,6 +192,7 @@ VARIANTS: dict[str, dict] = {
         image_height=64,
         image_width=160,
         num_agent_queries=24,
+        agent_query_init="proposals",
         num_map_instances=4,
         map_points=5,
         memory_frames=2,

@@ -7,8 +7,9 @@ One call processes one frame of a batch of streams::
 
 The frame's images become sensor tokens with depth-based 3D points (``image_tokens``); the task
 tokens are learnable agent and point-level map queries with reference points spread over the
-range, an ego query from the standardised CAN bus (Linear + ReLU) and waypoint tokens. Each decoder block
-runs three B-Mamba layers, each on its own serialised sequence (joint modelling):
+range (or agent queries chosen from the sensor tokens: ``agent_proposals``), an ego query from
+the standardised CAN bus (Linear + ReLU) and waypoint tokens. Each decoder block runs three
+B-Mamba layers, each on its own serialised sequence (joint modelling):
 
 1. view correspondence learning (VCL): task tokens with the sensor tokens;
 2. long-term temporal fusion (LTF): task tokens with the memory's tokens (MLN-conditioned);
@@ -28,6 +29,7 @@ from torch import Tensor, nn
 
 from drivemamba.model import memory as memory_ops
 from drivemamba.model import scan_orders
+from drivemamba.model.agent_proposals import AgentProposals
 from drivemamba.model.bimamba import BiMambaBlock
 from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.contract import check, frame_spec, state_spec
@@ -152,8 +154,12 @@ class DriveMamba(nn.Module):
         self.agent_queries = nn.Parameter(torch.randn(cfg.num_agent_queries, c) * 0.02)
         self.map_queries = nn.Parameter(torch.randn(cfg.num_map_queries, c) * 0.02)
         self.waypoint_queries = nn.Parameter(torch.randn(cfg.num_waypoints, c) * 0.02)
-        # Reference points, learnable, spread uniformly over each range (unit coordinates).
-        self.agent_ref = nn.Parameter(torch.rand(cfg.num_agent_queries, 2))
+        # Reference points, learnable, spread uniformly over each range (unit coordinates); or,
+        # for the agents, chosen from the sensor tokens (agent_query_init = "proposals").
+        if cfg.agent_query_init == "proposals":
+            self.agent_proposals = AgentProposals(cfg)
+        else:
+            self.agent_ref = nn.Parameter(torch.rand(cfg.num_agent_queries, 2))
         self.map_ref = nn.Parameter(torch.rand(cfg.num_map_queries, 2))
         self.ego_query = nn.Sequential(nn.Linear(cfg.can_bus_dim, c), nn.ReLU())
         # The CAN bus is standardised before the paper's Linear + ReLU. Raw, a speed of 0-30 m/s
@@ -212,19 +218,25 @@ class DriveMamba(nn.Module):
                 memory = self._memory_tokens(state, frame)
 
         # task tokens and their initial references
+        agent_content = self.agent_queries.expand(batch, -1, -1)
+        if cfg.agent_query_init == "proposals":
+            with section("proposals"):
+                proposals = self.agent_proposals(image["tokens"], image["pos"], image["points"])
+            agent_content = agent_content + proposals["content"]
+            agent_ref = proposals["reference"]
+        else:
+            agent_ref = from_unit(self.agent_ref.clamp(0, 1), cfg.detection_range).expand(batch, -1, -1)
         can_bus = (frame["can_bus"] - self.can_bus_mean) / self.can_bus_std
         ego = self.ego_query(can_bus).unsqueeze(1)  # [B, 1, C]
         task = torch.cat(
             [
-                self.agent_queries.expand(batch, -1, -1),
+                agent_content,
                 self.map_queries.expand(batch, -1, -1),
                 ego,
                 self.waypoint_queries.expand(batch, -1, -1),
             ],
             dim=1,
         )
-        agent_ref = from_unit(self.agent_ref.clamp(0, 1), cfg.detection_range)
-        agent_ref = agent_ref.expand(batch, -1, -1)
         map_ref = from_unit(self.map_ref.clamp(0, 1), cfg.map_range).expand(batch, -1, -1)
         plan_ref = torch.zeros(batch, cfg.num_commands, cfg.num_waypoints, 2, device=task.device)
         initial_refs = (agent_ref, map_ref, plan_ref)
@@ -256,6 +268,11 @@ class DriveMamba(nn.Module):
         outputs["depth"] = image["depth"]
         if self.training:
             outputs["depth_logits"] = image["depth_logits"]
+            if cfg.agent_query_init == "proposals":
+                outputs["proposal_logits"] = proposals["logits"]
+                outputs["proposal_offsets"] = proposals["offsets"]
+                outputs["sensor_points"] = image["points"].detach()
+                outputs["sensor_origins"], outputs["sensor_rays"] = image["origins"], image["rays"]
 
         with section("memory"):
             scores = pred["agent_logits"].sigmoid().amax(dim=-1)

@@ -152,9 +152,9 @@ class ImageTokenizer(nn.Module):
         # P_ego = R K^-1 [u d, v d, d] + t, for every token's pixel centre and predicted depth.
         uv1 = torch.cat([self.pixels, torch.ones_like(self.pixels[..., :1])], dim=-1)  # [h, w, 3]
         rays = torch.einsum("bcij,hwj->bchwi", invert_intrinsics(intrinsics), uv1)  # K^-1 [u, v, 1]
-        cam_points = rays * depth.unsqueeze(-1)
-        points = torch.einsum("bcij,bchwj->bchwi", cam_to_ego[..., :3, :3], cam_points)
-        points = points + cam_to_ego[:, :, None, None, :3, 3]
+        ego_rays = torch.einsum("bcij,bchwj->bchwi", cam_to_ego[..., :3, :3], rays)  # per metre of depth
+        origins = cam_to_ego[:, :, None, None, :3, 3].expand_as(ego_rays)
+        points = origins + ego_rays * depth.unsqueeze(-1)
 
         tokens = feats.view(batch, n_cam, -1, h * w).transpose(2, 3).reshape(batch, n_cam * h * w, -1)
         return {
@@ -162,4 +162,8 @@ class ImageTokenizer(nn.Module):
             "points": points.reshape(batch, n_cam * h * w, 3),  # [B, G, 3] ego frame
             "depth": depth,  # [B, Ncam, h, w]
             "depth_logits": depth_logits.view(batch, n_cam, -1, h, w),
+            # each token's camera centre and ray (ego frame, per metre of camera depth): a depth d
+            # puts it at origin + d * ray (the proposal loss places tokens at their true depth)
+            "origins": origins.reshape(batch, n_cam * h * w, 3),
+            "rays": ego_rays.reshape(batch, n_cam * h * w, 3),
         }

@@ -10,6 +10,7 @@ import torch
 from safetensors.torch import load, save
 
 from drivemamba.model import memory as memory_ops
+from drivemamba.model.agent_proposals import AgentProposals
 from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.contract import check, frame_spec, output_spec, state_spec
 from drivemamba.model.drivemamba import DriveMamba, example_frame
@@ -143,6 +144,7 @@ def test_push_is_first_in_first_out():
         dict(use_ltf=False),
         dict(iterative_refinement=False),
         dict(residual_learning=False),
+        dict(agent_query_init="learned"),
     ],
     ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()),
 )
@@ -203,3 +205,40 @@ def test_config_round_trips_and_rejects_nonsense():
         DriveMambaConfig.variant("test", spatial_scan="zigzag")
     with pytest.raises(ValueError, match="unknown variant"):
         DriveMambaConfig.variant("huge")
+    with pytest.raises(ValueError, match="agent_query_init"):
+        DriveMambaConfig.variant("test", agent_query_init="random")
+    with pytest.raises(ValueError, match="sensor tokens"):
+        DriveMambaConfig.variant("test", agent_query_init="proposals", num_agent_queries=241)  # 240 tokens
+
+
+def test_the_paper_variants_learn_their_agent_references_and_the_cpu_ones_choose_them():
+    assert DriveMambaConfig.variant("tiny").agent_query_init == "learned"  # the paper's queries
+    assert DriveMambaConfig.variant("nano").agent_query_init == "proposals"
+    learned = DriveMamba(DriveMambaConfig.variant("test", agent_query_init="learned"))
+    chosen = DriveMamba(DriveMambaConfig.variant("test"))
+    assert hasattr(learned, "agent_ref") and not hasattr(learned, "agent_proposals")
+    assert hasattr(chosen, "agent_proposals") and not hasattr(chosen, "agent_ref")
+
+
+def test_proposals_take_the_best_scored_tokens_points_plus_offsets():
+    cfg = DriveMambaConfig.variant("test", num_agent_queries=3, memory_topk=2)
+    torch.manual_seed(0)
+    head = AgentProposals(cfg).eval()
+    g, c = 10, cfg.embed_dim
+    tokens, pos = torch.randn(2, g, c), torch.randn(2, g, c)
+    points = torch.rand(2, g, 3) * 40 - 20
+    points[1, 4, :2] = torch.tensor([500.0, -500.0])  # far outside the detection range
+    with torch.no_grad():
+        out = head(tokens, pos, points)
+        best = out["logits"].amax(dim=-1)
+        expected = best.topk(3, dim=1).indices
+        assert torch.equal(out["index"], expected)
+        centre = points[..., :2] + out["offsets"]
+        for b in range(2):
+            for k, j in enumerate(expected[b].tolist()):
+                x, y = centre[b, j].tolist()
+                x_min, x_max, y_min, y_max = cfg.detection_range
+                assert x_min < out["reference"][b, k, 0] < x_max and y_min < out["reference"][b, k, 1] < y_max
+                if x_min < x < x_max and y_min < y < y_max:
+                    assert torch.allclose(out["reference"][b, k], centre[b, j])
+        assert torch.allclose(out["content"], head.content(tokens.gather(1, expected[..., None].expand(-1, -1, c))))

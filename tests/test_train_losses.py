@@ -21,6 +21,7 @@ from drivemamba.train.losses import (
     depth_bins,
     direction_loss,
     point_orders,
+    proposal_targets,
     resample_polylines,
 )
 
@@ -317,3 +318,77 @@ def test_a_frame_without_ground_truth_costs_only_its_background():
     assert all(float(terms[name]) == 0.0 for name in TERMS if name not in ("det_cls", "map_cls"))
     total.backward()
     assert torch.isfinite(out["agent_logits"].grad).all() and out["agent_logits"].grad.abs().sum() > 0
+
+
+def box(x: float, y: float, yaw: float, w: float = 2.0, length: float = 4.0) -> list[float]:
+    return [x, y, 0.8, w, length, 1.6, math.sin(yaw), math.cos(yaw), 0.0, 0.0]
+
+
+def test_a_token_belongs_to_the_box_whose_widened_footprint_holds_its_point():
+    boxes = torch.tensor([box(10, 0, 0.0), box(0, 10, math.pi / 2), box(11.5, 1.0, 0.0, w=1.0, length=1.0)])
+    points = torch.tensor(
+        [
+            [12.4, -0.3],  # inside box 0 along its length (2 + 0.5 m)
+            [12.6, 0.0],  # beyond it
+            [10.0, 1.45],  # inside across its width (1 + 0.5 m)
+            [0.0, 12.4],  # box 1 is turned: its length runs along y
+            [2.4, 10.0],  # ... so 2.4 m across it is outside
+            [11.2, 1.2],  # in boxes 0 and 2: the nearest centre (box 2) wins
+        ]
+    )
+    assert proposal_targets(points, boxes).tolist() == [0, -1, 0, 1, -1, 2]
+    assert proposal_targets(points, boxes[:0]).tolist() == [-1] * 6
+
+
+def test_proposal_losses_reward_the_right_class_and_offset_per_positive_token():
+    cfg = DriveMambaConfig.variant("test", num_layers=1)
+    target = make_targets(0)
+    g = target.boxes.shape[0] + 2
+    points = torch.zeros(1, g, 3)
+    points[0, : g - 2, :2] = target.boxes[:, :2] + 0.3  # one token on each box, 0.3 m off its centre
+    points[0, g - 2 :, :2] = torch.tensor([[200.0, 0.0], [0.0, 200.0]])  # two on nothing
+    out = perfect_outputs([target])
+    offsets = torch.full((1, g, 2), -0.3)
+    right = torch.full((1, g, len(cfg.detection_classes)), -12.0)
+    right[0, torch.arange(g - 2), target.labels] = 12.0
+    wrong = right.roll(1, dims=-1)
+    terms = {}
+    for name, logits, off in (("perfect", right, offsets), ("wrong", wrong, offsets), ("off", right, offsets + 1.0)):
+        out.update(proposal_logits=logits, proposal_offsets=off, sensor_points=points)
+        _, terms[name] = DriveMambaLoss(cfg)(out, [target])
+    assert terms["perfect"]["proposal_cls"] < 1e-3 and terms["perfect"]["proposal_offset"] < 1e-5
+    assert terms["wrong"]["proposal_cls"] > 1.0
+    # 1 m off in x and y: 2 m of L1 per positive token, times the weight 0.25
+    assert math.isclose(float(terms["off"]["proposal_offset"]), 0.5, rel_tol=1e-4)
+
+
+def test_proposal_positives_come_from_the_true_depth_and_offsets_from_the_predicted_point():
+    cfg = DriveMambaConfig.variant("test", num_layers=1)
+    target = make_targets(0)
+    target.boxes = torch.tensor([box(10.0, 0.0, 0.0)])
+    target.labels = torch.tensor([3])
+    target.motion, target.motion_valid = target.motion[:1], target.motion_valid[:1]
+    target.depth = torch.zeros(cfg.num_cameras, cfg.image_height, cfg.image_width)
+    target.depth[0, 5, 5] = 10.0  # token 0 (camera 0, patch 0) sees something 10 m away
+    target.depth[0, 5, 21] = 40.0  # token 1: 40 m away, on nothing
+    g = cfg.num_sensor_tokens
+    rays = torch.zeros(1, g, 3)
+    rays[..., 0] = 1.0  # every token looks along x
+    points = torch.full((1, g, 3), 30.0)  # the model puts token 0 at 30 m: behind the box
+    out = perfect_outputs([target])
+    logits = torch.full((1, g, len(cfg.detection_classes)), -12.0)
+    logits[0, 0, 3] = 12.0
+    offsets = torch.zeros(1, g, 2)
+    offsets[0, 0] = torch.tensor([-20.0, -30.0])  # from (30, 30) to the centre (10, 0)
+    out.update(
+        proposal_logits=logits,
+        proposal_offsets=offsets,
+        sensor_points=points,
+        sensor_origins=torch.zeros(1, g, 3),
+        sensor_rays=rays,
+    )
+    _, terms = DriveMambaLoss(cfg)(out, [target])
+    assert terms["proposal_cls"] < 1e-3 and terms["proposal_offset"] < 1e-5
+    logits[0, 0, 3] = -12.0  # calling token 0 background is wrong
+    _, terms = DriveMambaLoss(cfg)(out, [target])
+    assert terms["proposal_cls"] > 1.0

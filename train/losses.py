@@ -13,6 +13,13 @@ The terms (each already multiplied by its ``LossWeights`` entry, summed over the
   on focal classification cost plus L1 cost of the encoded box (x, y, z, log w, log l, log h,
   sin, cos); the loss is sigmoid focal loss over all queries (unmatched ones are background)
   and L1 on the matched encoded boxes (velocity at 0.2), both per ground-truth box.
+- ``proposal_cls``, ``proposal_offset`` (``agent_query_init = "proposals"`` only): the dense
+  head that chooses the agent queries (``drivemamba.model.agent_proposals``). A sensor token
+  whose 3D point at its ground-truth depth (the nearest in its patch; the model's predicted
+  depth where a frame has no depth maps) lies in a box's footprint widened by 0.5 m is that
+  box's (the nearest centre's, if several): sigmoid focal loss on every token's class scores
+  and L1 of the offset from its predicted point to the box centre (metres), both per positive
+  token. Counted once.
 - ``map_cls``, ``map_pts``: map (MapTR). Instances are matched on focal cost plus point-wise
   L1 under the best point order of the ground truth (both directions of an open polyline;
   every cyclic shift and both directions of a closed one, i.e. one that ends where it starts,
@@ -65,6 +72,7 @@ FOCAL_ALPHA, FOCAL_GAMMA = 0.25, 2.0
 
 # VAD's constraint thresholds and filters (metres, scores after the sigmoid)
 SCORE_THRESHOLD = 0.5
+PROPOSAL_MARGIN_M = 0.5  # a token is an object's when its point is within 0.5 m of the box
 COLLISION_RADIUS_M = 3.0
 COLLISION_LONGITUDINAL_M = 3.0  # VAD's y_dis_thresh (VAD's y is forward)
 COLLISION_LATERAL_M = 1.5  # VAD's x_dis_thresh (VAD's x is lateral)
@@ -125,6 +133,8 @@ class LossWeights:
 
     det_cls: float = 2.0
     det_box: float = 0.25
+    proposal_cls: float = 2.0
+    proposal_offset: float = 0.25
     map_cls: float = 2.0
     map_pts: float = 5.0
     depth: float = 1.0
@@ -204,21 +214,43 @@ def point_orders(points: Tensor, closed: Tensor | None = None) -> Tensor:
     return orders
 
 
-def depth_bins(depth: Tensor, grid: tuple[int, int], depth_range: tuple[float, float], bins: int) -> Tensor:
-    """Ground-truth depth [..., H, W] (metres, 0 = none) -> the bin of each token [..., h, w]
-    (bin centres ``linspace(*depth_range, bins)``, as the model's), -1 where there is no depth in
-    range. A token takes the nearest valid depth of its pixel patch (BEVDepth)."""
+def token_depths(depth: Tensor, grid: tuple[int, int]) -> Tensor:
+    """Ground-truth depth [..., H, W] (metres, 0 = none) -> each token's [..., h, w]: the nearest
+    valid depth of its pixel patch (BEVDepth), inf where the patch has none."""
     h, w = grid
     height, width = depth.shape[-2:]
     if height % h or width % w:
         raise ValueError(f"depth maps of {height} x {width} do not divide into a {h} x {w} token grid")
     patches = depth.reshape(*depth.shape[:-2], h, height // h, w, width // w)
-    nearest = torch.where(patches > 0, patches, torch.full_like(patches, math.inf)).amin(dim=(-3, -1))
+    return torch.where(patches > 0, patches, torch.full_like(patches, math.inf)).amin(dim=(-3, -1))
+
+
+def depth_bins(depth: Tensor, grid: tuple[int, int], depth_range: tuple[float, float], bins: int) -> Tensor:
+    """Ground-truth depth [..., H, W] (metres, 0 = none) -> the bin of each token [..., h, w]
+    (bin centres ``linspace(*depth_range, bins)``, as the model's), -1 where there is no depth in
+    range. A token takes the nearest valid depth of its pixel patch (BEVDepth)."""
+    nearest = token_depths(depth, grid)
     lo, hi = depth_range
     step = (hi - lo) / max(bins - 1, 1)
     index = torch.round((nearest - lo) / step)
     valid = torch.isfinite(nearest) & (index >= 0) & (index <= bins - 1)
     return torch.where(valid, index, torch.full_like(index, -1)).long()
+
+
+def proposal_targets(points: Tensor, boxes: Tensor, margin_m: float = PROPOSAL_MARGIN_M) -> Tensor:
+    """For each token's BEV point [G, 2], the index of the box [N, 10] whose footprint (widened by
+    ``margin_m``) holds it, the nearest centre first; -1 for none. Boxes are x, y, z, w, l, h,
+    sin, cos, ...; the length runs along the heading."""
+    if not len(boxes):
+        return torch.full(points.shape[:1], -1, dtype=torch.long, device=points.device)
+    offset = points[:, None, :] - boxes[None, :, :2]  # [G, N, 2]
+    sin, cos = boxes[:, 6], boxes[:, 7]
+    along = offset[..., 0] * cos + offset[..., 1] * sin
+    across = -offset[..., 0] * sin + offset[..., 1] * cos
+    inside = (along.abs() <= boxes[:, 4] / 2 + margin_m) & (across.abs() <= boxes[:, 3] / 2 + margin_m)
+    distance = torch.where(inside, offset.norm(dim=-1), torch.full_like(along, math.inf))
+    nearest, index = distance.min(dim=1)
+    return torch.where(torch.isfinite(nearest), index, torch.full_like(index, -1))
 
 
 def _weighted_mean(values: Tensor, weight: Tensor) -> Tensor:
@@ -352,6 +384,8 @@ class DriveMambaLoss:
                 terms[name] = terms[name] + value
         if "depth_logits" in outputs:
             terms["depth"] = self._depth(outputs["depth_logits"], targets)
+        if "proposal_logits" in outputs:
+            terms["proposal_cls"], terms["proposal_offset"] = self._proposals(outputs, targets)
 
         weighted = {name: getattr(w, name) * value for name, value in terms.items()}
         total = torch.stack(list(weighted.values())).sum()
@@ -476,6 +510,35 @@ class DriveMambaLoss:
             "plan_boundary": boundary_loss(plan, plan_valid, map_points, perception["boundary_keep"]),
             "plan_direction": direction_loss(plan, plan_valid, map_points, perception["divider_keep"]),
         }
+
+    def _proposals(self, outputs: Mapping[str, Tensor], targets: list[FrameTargets]) -> tuple[Tensor, Tensor]:
+        """Focal loss of the sensor tokens' class scores and L1 of the positives' centre offsets
+        (from the token's predicted point), each per positive token. A token's object is found
+        where its ground-truth depth puts it (``proposal_targets``), or, for frames without depth
+        maps, its predicted depth: with the predicted depth of a model in training, most tokens
+        that see an object land behind or before it and would be taught that they see nothing."""
+        cfg = self.cfg
+        logits, offsets = outputs["proposal_logits"], outputs["proposal_offsets"]  # [B, G, K], [B, G, 2]
+        points = outputs["sensor_points"][..., :2]
+        labels = torch.zeros_like(logits)
+        offset_l1, positives = offsets.sum() * 0.0, 0  # a gradient (zero) even without positives, for DDP
+        for b, gt in enumerate(targets):
+            box = gt.boxes.float()
+            where = points[b]
+            if gt.depth is not None and "sensor_rays" in outputs:
+                depth = token_depths(gt.depth.float(), (cfg.feature_height, cfg.feature_width)).reshape(-1, 1)
+                seen = torch.isfinite(depth)
+                true_points = outputs["sensor_origins"][b] + outputs["sensor_rays"][b] * torch.where(seen, depth, 0.0)
+                where = torch.where(seen, true_points[:, :2], torch.full_like(where, math.inf))
+            owner = proposal_targets(where, box)
+            tokens = (owner >= 0).nonzero().squeeze(1)
+            if len(tokens):
+                labels[b, tokens, gt.labels[owner[tokens]]] = 1.0
+                target = box[owner[tokens], :2] - points[b, tokens]
+                offset_l1 = offset_l1 + (offsets[b, tokens] - target).abs().sum()
+                positives += len(tokens)
+        cls = sigmoid_focal_loss(logits, labels, alpha=FOCAL_ALPHA, gamma=FOCAL_GAMMA, reduction="sum")
+        return cls / max(positives, 1), offset_l1 / max(positives, 1)
 
     def _depth(self, depth_logits: Tensor, targets: list[FrameTargets]) -> Tensor:
         """Cross-entropy of the depth bins over the tokens with a ground-truth depth."""

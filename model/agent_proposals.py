@@ -1,0 +1,71 @@
+"""Agent queries chosen from the sensor tokens (two-stage query selection), an option.
+
+The paper initialises the agent queries as learnable embeddings with learnable reference points
+spread over the range (DAB-DETR; ``agent_query_init = "learned"``, the paper's variants). Such
+queries need tens of epochs before a query learns to find the object near its reference: the
+embedded default model, trained for 76 minutes of a 2-core CPU that way, never learned to detect
+(mAP 0.002). With ``agent_query_init = "proposals"`` (the CPU-sized variants), a dense head on
+the sensor tokens scores every token for each class and predicts the offset from the token's
+depth-based 3D point to the centre of the object it sees; the top-``num_agent_queries`` tokens
+give the agent queries their reference points (point + offset) and add their projected
+features to the learned content, as two-stage Deformable DETR and DINO's query selection do.
+Dense heads learn quickly (every token that sees an object is a positive), and a query then
+starts at an object instead of having to find one. The head is trained by ``proposal_cls`` and
+``proposal_offset`` in ``drivemamba.train.losses``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from drivemamba.model.config import DriveMambaConfig
+from drivemamba.model.heads import mlp_head
+
+# The offsets run to a few metres (half an object, plus the depth's error): raw head outputs are
+# O(1), so they are in units of 2 m.
+OFFSET_SCALE_M = 2.0
+
+
+class AgentProposals(nn.Module):
+    """Scores, centre offsets and top-K selection over the sensor tokens."""
+
+    def __init__(self, cfg: DriveMambaConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.embed_dim
+        self.cls = mlp_head(c, len(cfg.detection_classes))
+        self.offset = mlp_head(c, 2)
+        self.content = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, c))
+        with torch.no_grad():
+            self.cls[-1].bias.fill_(-4.6)  # focal-loss prior: sigmoid = 0.01
+            self.offset[-1].weight.mul_(0.1)
+            self.offset[-1].bias.zero_()
+
+    def forward(self, tokens: Tensor, pos: Tensor, points: Tensor) -> dict[str, Tensor]:
+        """tokens, pos [B, G, C] (sensor tokens and their position embedding), points [B, G, 3]
+        (their 3D points, ego frame) -> ``logits`` [B, G, classes] and ``offsets`` [B, G, 2]
+        (metres) of every token; of the top-K tokens by best class score, ``index`` [B, K],
+        ``reference`` [B, K, 2] (point + offset, detached, inside the detection range) and
+        ``content`` [B, K, C] (their projected features)."""
+        cfg = self.cfg
+        features = tokens + pos
+        logits = self.cls(features)
+        offsets = self.offset(features) * OFFSET_SCALE_M
+        index = logits.detach().amax(dim=-1).topk(cfg.num_agent_queries, dim=1).indices  # [B, K]
+        centre = (points[..., :2] + offsets).detach()
+        reference = centre.gather(1, index.unsqueeze(-1).expand(-1, -1, 2))
+        x_min, x_max, y_min, y_max = cfg.detection_range
+        # Strictly inside the range: the heads refine references in inverse-sigmoid space.
+        margin = 1e-3 * (x_max - x_min)
+        low = reference.new_tensor([x_min + margin, y_min + margin])
+        high = reference.new_tensor([x_max - margin, y_max - margin])
+        reference = torch.maximum(torch.minimum(reference, high), low)
+        chosen = tokens.gather(1, index.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
+        return {
+            "logits": logits,
+            "offsets": offsets,
+            "index": index,
+            "reference": reference,
+            "content": self.content(chosen),
+        }
