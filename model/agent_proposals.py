@@ -1,17 +1,22 @@
 """Agent queries chosen from the sensor tokens (two-stage query selection), an option.
 
 The paper initialises the agent queries as learnable embeddings with learnable reference points
-spread over the range (DAB-DETR; ``agent_query_init = "learned"``, the paper's variants). Such
-queries need tens of epochs before a query learns to find the object near its reference: the
-embedded default model, trained for 76 minutes of a 2-core CPU that way, never learned to detect
-(mAP 0.002). With ``agent_query_init = "proposals"`` (the CPU-sized variants), a dense head on
-the sensor tokens scores every token for each class and predicts the offset from the token's
-depth-based 3D point to the centre of the object it sees; the top-``num_agent_queries`` tokens
-give the agent queries their reference points (point + offset) and add their projected
-features to the learned content, as two-stage Deformable DETR and DINO's query selection do.
-Dense heads learn quickly (every token that sees an object is a positive), and a query then
-starts at an object instead of having to find one. The head is trained by ``proposal_cls`` and
-``proposal_offset`` in ``drivemamba.train.losses``.
+spread over the range (DAB-DETR; ``agent_query_init = "learned"``, every variant's default).
+Such queries need tens of epochs before a query learns to find the object near its reference:
+the embedded default model, trained for 76 minutes of a 2-core CPU that way, does not detect
+(mAP 0.002). With ``agent_query_init = "proposals"``, a dense head on the sensor tokens scores
+every token for each class and predicts the offset from the token's depth-based 3D point to the
+centre of the object it sees; the top-``num_agent_queries`` tokens give the agent queries their
+reference points (point + offset) and add their projected features to the learned content, as
+two-stage Deformable DETR and DINO's query selection do. The head is trained by
+``proposal_cls`` and ``proposal_offset`` in ``drivemamba.train.losses``.
+
+Measured with the default model's recipe (nano, 3200 steps, the same data and seed): the dense
+head learns to rank tokens on objects first, but its centres are metres off (the token depth's
+error), the decoder's class head still collapsed to one score for every query, and the result
+was no better (mAP 0.000, NDS 0.047, L2 1.234 m, collisions 0.85%, closed-loop Driving Score
+40.81, against 0.002, 0.050, 1.195 m, 0.90% and 42.06 for learned queries), so the default
+model keeps the paper's queries and this stays an option.
 """
 
 from __future__ import annotations

@@ -168,9 +168,8 @@ VARIANTS: dict[str, dict] = {
     "base": dict(num_layers=6, embed_dim=512, backbone="vim_b16", image_height=384, image_width=1056),
     "large": dict(num_layers=12, embed_dim=768, backbone="vit_l16", image_height=512, image_width=1408),
     # nano: the embedded default; MobileNetV3-Small keeps the backbone ~13x cheaper than
-    # ResNet-18 on the CPU and the whole model a few MB. The CPU-sized variants choose their
-    # agent queries from the sensor tokens: learned queries did not learn to detect within a
-    # CPU's training budget (drivemamba.model.agent_proposals).
+    # ResNet-18 on the CPU and the whole model a few MB. (agent_query_init="proposals" was
+    # tried for the default model and measured worse: drivemamba.model.agent_proposals.)
     "nano": dict(
         num_layers=2,
         embed_dim=128,
@@ -178,7 +177,6 @@ VARIANTS: dict[str, dict] = {
         image_height=128,
         image_width=352,
         num_agent_queries=300,
-        agent_query_init="proposals",
         num_map_instances=30,
         map_points=20,
         memory_frames=4,
@@ -192,7 +190,6 @@ VARIANTS: dict[str, dict] = {
         image_height=64,
         image_width=160,
         num_agent_queries=24,
-        agent_query_init="proposals",
         num_map_instances=4,
         map_points=5,
         memory_frames=2,

@@ -144,7 +144,7 @@ def test_push_is_first_in_first_out():
         dict(use_ltf=False),
         dict(iterative_refinement=False),
         dict(residual_learning=False),
-        dict(agent_query_init="learned"),
+        dict(agent_query_init="proposals"),
     ],
     ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()),
 )
@@ -211,11 +211,10 @@ def test_config_round_trips_and_rejects_nonsense():
         DriveMambaConfig.variant("test", agent_query_init="proposals", num_agent_queries=241)  # 240 tokens
 
 
-def test_the_paper_variants_learn_their_agent_references_and_the_cpu_ones_choose_them():
-    assert DriveMambaConfig.variant("tiny").agent_query_init == "learned"  # the paper's queries
-    assert DriveMambaConfig.variant("nano").agent_query_init == "proposals"
-    learned = DriveMamba(DriveMambaConfig.variant("test", agent_query_init="learned"))
-    chosen = DriveMamba(DriveMambaConfig.variant("test"))
+def test_agent_queries_learn_their_references_unless_chosen_from_the_sensor_tokens():
+    assert all(DriveMambaConfig.variant(v).agent_query_init == "learned" for v in ("tiny", "nano"))  # the paper's
+    learned = DriveMamba(DriveMambaConfig.variant("test"))
+    chosen = DriveMamba(DriveMambaConfig.variant("test", agent_query_init="proposals"))
     assert hasattr(learned, "agent_ref") and not hasattr(learned, "agent_proposals")
     assert hasattr(chosen, "agent_proposals") and not hasattr(chosen, "agent_ref")
 

@@ -263,10 +263,11 @@ def test_depth_bins_take_the_nearest_valid_depth_of_each_patch():
     assert bins.tolist() == [[[1, -1], [-1, 0]]]
 
 
-def test_the_model_trains_through_the_loss_with_finite_gradients():
+@pytest.mark.parametrize("agent_query_init", ["learned", "proposals"])
+def test_the_model_trains_through_the_loss_with_finite_gradients(agent_query_init):
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    cfg = DriveMambaConfig.variant("test")
+    cfg = DriveMambaConfig.variant("test", agent_query_init=agent_query_init)
     model = DriveMamba(cfg).train()
     frame = example_frame(cfg, 2)
     targets = []
