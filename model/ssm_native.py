@@ -208,16 +208,15 @@ def selective_scan_native(
     if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors):
         A, B, C = _kernel_state_inputs(u, A, B.transpose(1, 2), C.transpose(1, 2))  # B, C: [batch, L, N]
     else:  # no gradient through the re-layout: the kernel's own, faster one
-        n = A.shape[1]
-        A, B, C = _kernel_A(u, A), _steps_layout(B, n), _steps_layout(C, n)
+        A, B, C = _kernel_A(u, A), _steps_layout(B), _steps_layout(C)
     out = _NativeScan.apply(f32(u), f32(delta), A, B, C, f32(D), f32(z), f32(delta_bias), delta_softplus)
     return out.to(u.dtype)
 
 
-def _steps_layout(x: Tensor, n: int) -> Tensor:
+def _steps_layout(x: Tensor) -> Tensor:
     """B or C [batch, N, L] -> the kernel's [batch, L, N padded to a multiple of 8], float32."""
     x = x.float().contiguous()
-    batch, _, length = x.shape
+    batch, n, length = x.shape
     out = torch.empty(batch, length, n + (-n % VECTOR_WIDTH))
     status = _lib().drivemamba_state_to_steps(
         _ptr(x), _ptr(out), batch, n, length, out.shape[2], torch.get_num_threads()

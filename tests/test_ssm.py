@@ -246,4 +246,4 @@ def test_the_kernels_relayout_of_b_and_c_is_a_padded_transpose(shape):
     x = torch.randn(*shape)
     n = shape[1]
     expected = torch.nn.functional.pad(x.transpose(1, 2), (0, -n % 8))
-    assert torch.equal(ssm_native._steps_layout(x, n), expected)
+    assert torch.equal(ssm_native._steps_layout(x), expected)

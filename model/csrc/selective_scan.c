@@ -329,30 +329,22 @@ static void block_rows(float *x, int64_t st, int64_t sc, int64_t width, int64_t 
 }
 
 /* B or C from mamba's [batch, N, L] to the kernels' [batch, L, Np] (Np >= N; states N..Np-1
- * zero), 8 x 8 blocks at a time through register transposes, blocks split over the threads.
- * torch's own copy of the transposed view took ~2% of a d = 512 forward. */
+ * zero): each group of 8 states is a block of per-state rows scattered by block_rows (8 x 8
+ * register transposes), the groups split over the threads. torch's own copy of the transposed
+ * view took ~2% of a d = 512 forward. */
 int drivemamba_state_to_steps(const float *x, float *out, int64_t batch, int64_t N, int64_t L, int64_t Np,
                               int n_threads) {
     if (Np < N || Np % VW != 0) return 1;
-    const int64_t steps = (L + VW - 1) / VW, groups = Np / VW;
+    const int64_t groups = Np / VW;
 #pragma omp parallel for num_threads(n_threads) schedule(static) collapse(2)
     for (int64_t b = 0; b < batch; ++b)
-        for (int64_t k = 0; k < steps; ++k) {
-            const int64_t t0 = k * VW;
-            const float *src = x + b * N * L;
-            float *dst = out + b * L * Np;
-            for (int64_t g = 0; g < groups; ++g) {
-                const int64_t n0 = g * VW;
-                if (t0 + VW <= L && n0 + VW <= N) {
-                    vf r[VW];
-                    for (int i = 0; i < VW; ++i) r[i] = load(src + (n0 + i) * L + t0);
-                    transpose8(r);
-                    for (int i = 0; i < VW; ++i) store(dst + (t0 + i) * Np + n0, r[i]);
-                    continue;
-                }
-                for (int64_t t = t0; t < t0 + VW && t < L; ++t) /* edges: element by element */
-                    for (int64_t n = n0; n < n0 + VW; ++n) dst[t * Np + n] = n < N ? src[n * L + t] : 0.0f;
-            }
+        for (int64_t g = 0; g < groups; ++g) {
+            const int64_t n0 = g * VW, width = N - n0 < VW ? (N - n0 > 0 ? N - n0 : 0) : VW;
+            float *dst = out + b * L * Np + n0;
+            if (width) /* block_rows only reads its rows when scattering */
+                block_rows(dst, Np, 1, width, L, (float *)(x + b * N * L + n0 * L), 0);
+            for (int64_t t = 0; t < L; ++t) /* the padded states */
+                for (int64_t k = width; k < VW; ++k) dst[t * Np + k] = 0.0f;
         }
     return 0;
 }
