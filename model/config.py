@@ -35,6 +35,9 @@ TEMPORAL_SCANS = ("spatial_first", "temporal_first")
 # How the agent queries start: "learned" (the paper: learnable embeddings and reference points)
 # or "proposals" (chosen from the sensor tokens by a dense head; drivemamba.model.agent_proposals).
 AGENT_QUERY_INITS = ("learned", "proposals")
+# Where the first block's plan starts: "zero" (every waypoint at the ego's origin) or
+# "constant_velocity" (the CAN bus's velocity carried over each 0.5 s step; the blocks refine it).
+PLAN_INITS = ("zero", "constant_velocity")
 BACKBONES = ("resnet18", "resnet34", "resnet50", "resnet101", "vim_b16", "vit_l16")
 
 
@@ -57,6 +60,7 @@ class DriveMambaConfig:
     # task tokens
     num_agent_queries: int = 900
     agent_query_init: str = "learned"
+    plan_init: str = "zero"
     num_map_instances: int = 125
     map_points: int = 20  # point-level map queries per instance
     num_waypoints: int = 6  # planning steps (and waypoint tokens), 0.5 s apart
@@ -76,6 +80,9 @@ class DriveMambaConfig:
     depth_range: tuple[float, float] = (1.0, 60.0)
     depth_bins: int = 64
     bev_grid: int = 50  # cells per side for serialisation
+    # the range (x_min, x_max, y_min, y_max) that grid covers; None: map_range, the paper's
+    # 60 m x 30 m perception range. Tokens outside it clamp to the border cells.
+    scan_range: tuple[float, float, float, float] | None = None
     trajectory_points: int = 30  # waypoints interpolated for the trajectory-centric scan
     # scans and ablations (the paper's scan and design tables)
     spatial_scan: str = "hybrid"
@@ -94,6 +101,8 @@ class DriveMambaConfig:
         self.map_classes = tuple(self.map_classes)
         for name in ("detection_range", "map_range", "z_range", "depth_range"):
             setattr(self, name, tuple(float(v) for v in getattr(self, name)))
+        if self.scan_range is not None:
+            self.scan_range = tuple(float(v) for v in self.scan_range)
         if self.spatial_scan not in SPATIAL_SCANS:
             raise ValueError(f"spatial_scan must be one of {SPATIAL_SCANS}, got {self.spatial_scan!r}")
         if self.temporal_scan not in TEMPORAL_SCANS:
@@ -104,6 +113,8 @@ class DriveMambaConfig:
             raise ValueError("image height and width must be multiples of 32")
         if self.agent_query_init not in AGENT_QUERY_INITS:
             raise ValueError(f"agent_query_init must be one of {AGENT_QUERY_INITS}, got {self.agent_query_init!r}")
+        if self.plan_init not in PLAN_INITS:
+            raise ValueError(f"plan_init must be one of {PLAN_INITS}, got {self.plan_init!r}")
         if self.agent_query_init == "proposals" and self.num_agent_queries > self.num_sensor_tokens:
             raise ValueError(
                 f"agent_query_init='proposals' chooses {self.num_agent_queries} agent queries from "
@@ -128,6 +139,11 @@ class DriveMambaConfig:
     @property
     def num_sensor_tokens(self) -> int:
         return self.num_cameras * self.feature_height * self.feature_width
+
+    @property
+    def bev_scan_range(self) -> tuple[float, float, float, float]:
+        """The range of the serialisation grid: scan_range, or map_range when it is None."""
+        return self.map_range if self.scan_range is None else self.scan_range
 
     @property
     def num_map_queries(self) -> int:
@@ -182,6 +198,8 @@ VARIANTS: dict[str, dict] = {
         memory_frames=4,
         memory_topk=64,
         depth_bins=32,
+        plan_init="constant_velocity",
+        scan_range=(-51.2, 51.2, -51.2, 51.2),
     ),
     "test": dict(
         num_layers=2,

@@ -8,8 +8,11 @@ One call processes one frame of a batch of streams::
 The frame's images become sensor tokens with depth-based 3D points (``image_tokens``); the task
 tokens are learnable agent and point-level map queries with reference points spread over the
 range (or agent queries chosen from the sensor tokens: ``agent_proposals``), an ego query from
-the standardised CAN bus (Linear + ReLU) and waypoint tokens. Each decoder block runs three
-B-Mamba layers, each on its own serialised sequence (joint modelling):
+the standardised CAN bus (Linear + ReLU) and waypoint tokens at the first block's plan: the
+origin, or (``plan_init = "constant_velocity"``, the nano model) the CAN bus's velocity held
+for 3 s, so that even the first block's trajectory-centric scan follows a real path and the
+planner learns a correction to it. Each decoder block runs three B-Mamba layers, each on its
+own serialised sequence (joint modelling):
 
 1. view correspondence learning (VCL): task tokens with the sensor tokens;
 2. long-term temporal fusion (LTF): task tokens with the memory's tokens (MLN-conditioned);
@@ -31,12 +34,14 @@ from drivemamba.model import memory as memory_ops
 from drivemamba.model import scan_orders
 from drivemamba.model.agent_proposals import AgentProposals
 from drivemamba.model.bimamba import BiMambaBlock
-from drivemamba.model.config import DriveMambaConfig
+from drivemamba.model.config import CAN_BUS_FIELDS, DriveMambaConfig
 from drivemamba.model.contract import check, frame_spec, state_spec
 from drivemamba.model.embeddings import AGENT, EGO, MAP, SENSOR, PositionEmbedding
 from drivemamba.model.heads import TaskHeads, from_unit
 from drivemamba.model.image_tokens import ImageTokenizer
 from drivemamba.model.profiling import section
+
+WAYPOINT_INTERVAL_S = 0.5  # the plan's steps (DESIGN.md: 2 Hz)
 
 
 def _spatial_orders(cfg: DriveMambaConfig, block: int) -> tuple[str, str]:
@@ -112,7 +117,7 @@ class DecoderBlock(nn.Module):
         """task [B, Nt, C] content, task_pos [B, Nt, C], task_xy [B, Nt, 2] (detached references),
         waypoint_xy [B, Tw, 2] (the current plan); returns the updated task tokens."""
         cfg, n_task = self.cfg, task.shape[1]
-        grid = scan_orders.BevGrid(cfg.bev_grid, cfg.bev_grid, *cfg.map_range)
+        grid = scan_orders.BevGrid(cfg.bev_grid, cfg.bev_grid, *cfg.bev_scan_range)
         n_interp = cfg.trajectory_points
         if self.vcl is not None:
             with section("serialisation"):
@@ -195,6 +200,18 @@ class DriveMamba(nn.Module):
         memory["content"] = self.memory_content_norm(state["memory_embedding"], memory["motion"])
         return memory
 
+    def _initial_plan(self, can_bus: Tensor) -> Tensor:
+        """The first block's plan reference [B, n_commands, Tw, 2] (metres, ego frame): the origin,
+        or the CAN bus's velocity held for each 0.5 s step (``plan_init``), for every command."""
+        cfg = self.cfg
+        batch = can_bus.shape[0]
+        if cfg.plan_init == "zero":
+            return can_bus.new_zeros(batch, cfg.num_commands, cfg.num_waypoints, 2)
+        velocity = can_bus[:, [CAN_BUS_FIELDS.index("velocity_x"), CAN_BUS_FIELDS.index("velocity_y")]]
+        times = WAYPOINT_INTERVAL_S * torch.arange(1, cfg.num_waypoints + 1, device=can_bus.device, dtype=can_bus.dtype)
+        plan = velocity[:, None, :] * times[None, :, None]  # [B, Tw, 2]
+        return plan.unsqueeze(1).expand(-1, cfg.num_commands, -1, -1)
+
     def forward(
         self, frame: dict[str, Tensor], state: dict[str, Tensor]
     ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
@@ -238,7 +255,7 @@ class DriveMamba(nn.Module):
             dim=1,
         )
         map_ref = from_unit(self.map_ref.clamp(0, 1), cfg.map_range).expand(batch, -1, -1)
-        plan_ref = torch.zeros(batch, cfg.num_commands, cfg.num_waypoints, 2, device=task.device)
+        plan_ref = self._initial_plan(frame["can_bus"])
         initial_refs = (agent_ref, map_ref, plan_ref)
 
         outputs: dict[str, Tensor] = {}

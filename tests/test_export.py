@@ -19,9 +19,9 @@ RTOL, ATOL = 1e-3, 1e-3
 COMPARED = ("boxes", "agent_logits", "motion", "map_points", "map_logits", "plan", "plan_commanded", "depth")
 
 
-def exported(variant: str, tmp_path_factory, scan: str = "plain") -> tuple[DriveMamba, str]:
+def exported(variant: str, tmp_path_factory, scan: str = "plain", **overrides) -> tuple[DriveMamba, str]:
     torch.manual_seed(0)
-    model = DriveMamba(DriveMambaConfig.variant(variant)).eval()
+    model = DriveMamba(DriveMambaConfig.variant(variant, **overrides)).eval()
     path = tmp_path_factory.mktemp("onnx") / f"{variant}-{scan}.onnx"
     return model, str(export_onnx(model, path, model_name=f"{variant}-test", scan=scan))
 
@@ -92,6 +92,13 @@ def test_the_fused_scan_is_one_node_per_scan_and_agrees_with_torch(test_export_f
     ]
     assert read_metadata(path)["drivemamba.scan"] == "fused"
     assert_runtimes_agree(model, path)
+
+
+def test_onnxruntime_and_torch_agree_with_the_nano_models_plan_start_and_scan_range(tmp_path_factory):
+    nano = DriveMambaConfig.variant("nano")
+    overrides = dict(plan_init=nano.plan_init, scan_range=nano.scan_range)
+    assert overrides != dict(plan_init="zero", scan_range=None)  # what the test variant exports already
+    assert_runtimes_agree(*exported("test", tmp_path_factory, **overrides), frames=3)
 
 
 @pytest.mark.slow

@@ -145,6 +145,8 @@ def test_push_is_first_in_first_out():
         dict(iterative_refinement=False),
         dict(residual_learning=False),
         dict(agent_query_init="proposals"),
+        dict(plan_init="constant_velocity"),
+        dict(scan_range=(-51.2, 51.2, -51.2, 51.2)),
     ],
     ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()),
 )
@@ -209,6 +211,31 @@ def test_config_round_trips_and_rejects_nonsense():
         DriveMambaConfig.variant("test", agent_query_init="random")
     with pytest.raises(ValueError, match="sensor tokens"):
         DriveMambaConfig.variant("test", agent_query_init="proposals", num_agent_queries=241)  # 240 tokens
+    with pytest.raises(ValueError, match="plan_init"):
+        DriveMambaConfig.variant("test", plan_init="teleport")
+    wide = DriveMambaConfig.variant("test", scan_range=[-50, 50, -20, 20])
+    assert wide.bev_scan_range == (-50.0, 50.0, -20.0, 20.0) and DriveMambaConfig.from_dict(wide.to_dict()) == wide
+    assert DriveMambaConfig.variant("tiny").bev_scan_range == DriveMambaConfig.variant("tiny").map_range  # the paper's
+
+
+@pytest.mark.parametrize("plan_init", ["zero", "constant_velocity"])
+def test_the_first_blocks_plan_starts_where_plan_init_says(plan_init):
+    cfg = DriveMambaConfig.variant("test", plan_init=plan_init)
+    torch.manual_seed(0)
+    model = DriveMamba(cfg).eval()
+    for block in model.blocks:  # no refinement: every block's plan is its reference
+        torch.nn.init.zeros_(block.heads.plan_reg[-1].weight)
+        torch.nn.init.zeros_(block.heads.plan_reg[-1].bias)
+    frame = example_frame(cfg, batch_size=2)
+    frame["can_bus"][:, 1:3] = torch.tensor([[12.0, 0.5], [3.0, -1.0]])  # velocity_x, velocity_y
+    with torch.no_grad():
+        out, _ = model(frame, model.initial_state(2))
+    t = 0.5 * torch.arange(1, cfg.num_waypoints + 1)
+    expected = frame["can_bus"][:, None, 1:3] * t[None, :, None]
+    if plan_init == "zero":
+        expected = torch.zeros_like(expected)
+    assert torch.allclose(out["plan_commanded"], expected, atol=1e-5)
+    assert torch.allclose(out["plan"], expected[:, None].expand_as(out["plan"]), atol=1e-5)
 
 
 def test_agent_queries_learn_their_references_unless_chosen_from_the_sensor_tokens():
