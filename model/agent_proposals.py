@@ -25,7 +25,7 @@ import torch
 from torch import Tensor, nn
 
 from drivemamba.model.config import DriveMambaConfig
-from drivemamba.model.heads import mlp_head
+from drivemamba.model.heads import FOCAL_PRIOR_BIAS, mlp_head
 
 # The offsets run to a few metres (half an object, plus the depth's error): raw head outputs are
 # O(1), so they are in units of 2 m.
@@ -43,7 +43,7 @@ class AgentProposals(nn.Module):
         self.offset = mlp_head(c, 2)
         self.content = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, c))
         with torch.no_grad():
-            self.cls[-1].bias.fill_(-4.6)  # focal-loss prior: sigmoid = 0.01
+            self.cls[-1].bias.fill_(FOCAL_PRIOR_BIAS)
             self.offset[-1].weight.mul_(0.1)
             self.offset[-1].bias.zero_()
 

@@ -38,6 +38,8 @@ AGENT_QUERY_INITS = ("learned", "proposals")
 # Where the first block's plan starts: "zero" (every waypoint at the ego's origin) or
 # "constant_velocity" (the CAN bus's velocity carried over each 0.5 s step; the blocks refine it).
 PLAN_INITS = ("zero", "constant_velocity")
+# Seconds between the plan's waypoints (and the motion forecast's steps): 2 Hz, as nuScenes.
+PLAN_STEP_S = 0.5
 BACKBONES = ("resnet18", "resnet34", "resnet50", "resnet101", "vim_b16", "vit_l16")
 
 

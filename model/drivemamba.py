@@ -34,14 +34,12 @@ from drivemamba.model import memory as memory_ops
 from drivemamba.model import scan_orders
 from drivemamba.model.agent_proposals import AgentProposals
 from drivemamba.model.bimamba import BiMambaBlock
-from drivemamba.model.config import CAN_BUS_FIELDS, DriveMambaConfig
+from drivemamba.model.config import CAN_BUS_FIELDS, PLAN_STEP_S, DriveMambaConfig
 from drivemamba.model.contract import check, frame_spec, state_spec
 from drivemamba.model.embeddings import AGENT, EGO, MAP, SENSOR, PositionEmbedding
 from drivemamba.model.heads import TaskHeads, from_unit
 from drivemamba.model.image_tokens import ImageTokenizer
 from drivemamba.model.profiling import section
-
-WAYPOINT_INTERVAL_S = 0.5  # the plan's steps (DESIGN.md: 2 Hz)
 
 
 def _spatial_orders(cfg: DriveMambaConfig, block: int) -> tuple[str, str]:
@@ -208,7 +206,7 @@ class DriveMamba(nn.Module):
         if cfg.plan_init == "zero":
             return can_bus.new_zeros(batch, cfg.num_commands, cfg.num_waypoints, 2)
         velocity = can_bus[:, [CAN_BUS_FIELDS.index("velocity_x"), CAN_BUS_FIELDS.index("velocity_y")]]
-        times = WAYPOINT_INTERVAL_S * torch.arange(1, cfg.num_waypoints + 1, device=can_bus.device, dtype=can_bus.dtype)
+        times = PLAN_STEP_S * torch.arange(1, cfg.num_waypoints + 1, device=can_bus.device, dtype=can_bus.dtype)
         plan = velocity[:, None, :] * times[None, :, None]  # [B, Tw, 2]
         return plan.unsqueeze(1).expand(-1, cfg.num_commands, -1, -1)
 

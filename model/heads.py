@@ -18,6 +18,9 @@ from drivemamba.model.config import DriveMambaConfig
 # velocities in units of 10 m/s; learning them in raw metres from a near-zero start is slow.
 STEP_SCALE = 5.0
 VELOCITY_SCALE = 10.0
+# The last bias of every focal-loss classifier (RetinaNet's prior): sigmoid(-4.6) = 0.01, so
+# the many background queries start with a small loss.
+FOCAL_PRIOR_BIAS = -4.6
 
 
 def mlp_head(dim: int, out: int) -> nn.Sequential:
@@ -62,8 +65,8 @@ class TaskHeads(nn.Module):
         nn.init.zeros_(self.plan_reg[-1].bias)
         with torch.no_grad():
             self.det_reg[-1].bias.copy_(torch.tensor([0, 0, -1.0, 0.6, 1.4, 0.4, 0, 1.0, 0, 0]))
-            self.det_cls[-1].bias.fill_(-4.6)  # focal-loss prior: sigmoid = 0.01
-            self.map_cls[-1].bias.fill_(-4.6)
+            self.det_cls[-1].bias.fill_(FOCAL_PRIOR_BIAS)
+            self.map_cls[-1].bias.fill_(FOCAL_PRIOR_BIAS)
 
     def forward(
         self,

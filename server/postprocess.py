@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivemamba.model.config import COMMANDS, DriveMambaConfig
+from drivemamba.model.config import COMMANDS, PLAN_STEP_S, DriveMambaConfig
 
 Arrays = dict[str, np.ndarray]
 DIGITS = 5
-PLAN_STEP_S = 0.5
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
