@@ -144,6 +144,29 @@ class DecoderBlock(nn.Module):
                 task = task + self.ffn(self.ffn_norm(task + task_pos))
         return task
 
+    def denoise(
+        self, queries: Tensor, pos: Tensor, xy: Tensor, waypoint_xy: Tensor, sensor: dict[str, Tensor]
+    ) -> Tensor:
+        """Training only: the denoising agent queries [B, Nd, C] (position embedding ``pos``,
+        references ``xy`` [B, Nd, 2], detached) through this block's VCL layer and FFN, in a
+        sequence of their own with the sensor tokens. A B-Mamba layer has no attention mask: in
+        the task tokens' sequence the real queries would read the denoising queries, which sit
+        at ground-truth boxes. Here they read the sensor tokens as a real query does, and no
+        real query reads them."""
+        n = queries.shape[1]
+        if self.vcl is not None:
+            grid = scan_orders.BevGrid(self.cfg.bev_grid, self.cfg.bev_grid, *self.cfg.bev_scan_range)
+            tokens = torch.cat([queries, sensor["tokens"]], dim=1)
+            tokens_pos = torch.cat([pos, sensor["pos"]], dim=1)
+            tokens_xy = torch.cat([xy, sensor["points"][..., :2]], dim=1)
+            perm = scan_orders.scan_order(
+                self.vcl_order, tokens_xy, waypoints=waypoint_xy, grid=grid, n_interp=self.cfg.trajectory_points
+            )
+            queries = self._scan("vcl", self.vcl, tokens, tokens_pos, perm, None)[:, :n]
+        if self.ffn is not None:
+            queries = queries + self.ffn(self.ffn_norm(queries + pos))
+        return queries
+
 
 class DriveMamba(nn.Module):
     """The whole model; see the module docstring."""
@@ -211,12 +234,19 @@ class DriveMamba(nn.Module):
         return plan.unsqueeze(1).expand(-1, cfg.num_commands, -1, -1)
 
     def forward(
-        self, frame: dict[str, Tensor], state: dict[str, Tensor]
+        self, frame: dict[str, Tensor], state: dict[str, Tensor], denoise_ref: Tensor | None = None
     ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """One frame for every stream of the batch -> (outputs, new state). ``denoise_ref``
+        [B, Nd, 2] (metres, ego frame; training only) adds query denoising: agent queries started
+        at those references (noised ground-truth centres, ``drivemamba.train.denoising``) go
+        through every block beside the real ones and give ``block{i}.dn_boxes`` and
+        ``block{i}.dn_logits``; the real outputs do not depend on them."""
         cfg = self.cfg
         batch = check(frame, frame_spec(cfg), "frame")
         if check(state, state_spec(cfg), "state") != batch:
             raise ValueError("frame and state have different batch sizes")
+        if denoise_ref is not None and (denoise_ref.dim() != 3 or denoise_ref.shape[::2] != (batch, 2)):
+            raise ValueError(f"denoise_ref must be [{batch}, Nd, 2], got {list(denoise_ref.shape)}")
         command = frame["command"].clamp(0, cfg.num_commands - 1)
 
         # sensor tokens and their position embedding (BEV position of the depth-based 3D point)
@@ -258,6 +288,11 @@ class DriveMamba(nn.Module):
 
         outputs: dict[str, Tensor] = {}
         na, nm = cfg.num_agent_queries, cfg.num_map_queries
+        if denoise_ref is not None:
+            # Denoising queries start as the mean agent query: a query that knows only where it is.
+            dn_ref = denoise_ref.detach()
+            dn = self.agent_queries.mean(dim=0).expand(batch, dn_ref.shape[1], -1)
+            dn_task = self.task_ids[:1].expand(dn_ref.shape[1])
         for i, block in enumerate(self.blocks):
             waypoint_xy = plan_ref.gather(1, command.view(-1, 1, 1, 1).expand(-1, 1, cfg.num_waypoints, 2)).squeeze(1)
             task_xy = torch.cat([agent_ref, map_ref, torch.zeros_like(ego[..., :2]), waypoint_xy], dim=1).detach()
@@ -272,6 +307,13 @@ class DriveMamba(nn.Module):
             # refined ones were detached above.
             with section("heads"):
                 pred = block.heads(agents, maps, ego_tok, waypoints, *refs, command)
+            if denoise_ref is not None:
+                dn_pos = block.position(dn_ref, torch.zeros_like(dn_ref[..., 0]), dn_task)
+                dn = block.denoise(dn, dn_pos, dn_ref, waypoint_xy.detach(), image)
+                dn_boxes, dn_logits = block.heads.detect(dn + dn_pos if cfg.residual_learning else dn, dn_ref)
+                pred["dn_boxes"], pred["dn_logits"] = dn_boxes, dn_logits
+                if cfg.iterative_refinement:
+                    dn_ref = dn_boxes[..., :2].detach()
             if cfg.iterative_refinement:
                 agent_ref = pred["boxes"][..., :2].detach()
                 map_ref = pred["map_points"].flatten(1, 2).detach()

@@ -68,6 +68,20 @@ class TaskHeads(nn.Module):
             self.det_cls[-1].bias.fill_(FOCAL_PRIOR_BIAS)
             self.map_cls[-1].bias.fill_(FOCAL_PRIOR_BIAS)
 
+    def detect(self, agents: Tensor, agent_ref: Tensor) -> tuple[Tensor, Tensor]:
+        """Agent tokens [B, N, C] and their references [B, N, 2] (metres) -> boxes [B, N, 10]
+        (x, y, z, w, l, h, sin, cos, vx, vy; the centre refined from the reference, the rest
+        regressed directly) and class logits [B, N, classes]."""
+        cfg = self.cfg
+        reg = self.det_reg(agents)
+        centre = from_unit(
+            (inverse_sigmoid(to_unit(agent_ref, cfg.detection_range)) + reg[..., :2]).sigmoid(), cfg.detection_range
+        )
+        size = reg[..., 3:6].clamp(max=4.0).exp()
+        yaw = torch.nn.functional.normalize(reg[..., 6:8], dim=-1, eps=1e-6)
+        velocity = reg[..., 8:10] * VELOCITY_SCALE
+        return torch.cat([centre, reg[..., 2:3], size, yaw, velocity], dim=-1), self.det_cls(agents)
+
     def forward(
         self,
         agents: Tensor,
@@ -84,17 +98,7 @@ class TaskHeads(nn.Module):
         plan_ref [B, n_commands, Tw, 2]; command [B]."""
         cfg = self.cfg
         batch = agents.shape[0]
-
-        # detection: centre refined from the reference, the rest regressed directly
-        reg = self.det_reg(agents)
-        centre = from_unit(
-            (inverse_sigmoid(to_unit(agent_ref, cfg.detection_range)) + reg[..., :2]).sigmoid(), cfg.detection_range
-        )
-        size = reg[..., 3:6].clamp(max=4.0).exp()
-        yaw = torch.nn.functional.normalize(reg[..., 6:8], dim=-1, eps=1e-6)
-        velocity = reg[..., 8:10] * VELOCITY_SCALE
-        boxes = torch.cat([centre, reg[..., 2:3], size, yaw, velocity], dim=-1)
-        agent_logits = self.det_cls(agents)
+        boxes, agent_logits = self.detect(agents, agent_ref)
 
         # motion: agent query + mode embedding -> per-step offsets, cumulated, relative to the centre
         modes = agents.unsqueeze(2) + self.mode_embedding.weight  # [B, Na, M, C]

@@ -44,6 +44,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--augment", action="store_true", help="global augmentation: random rotation and flip of each frame"
     )
+    parser.add_argument(
+        "--denoise-groups",
+        type=int,
+        default=0,
+        help="query denoising: groups of agent queries at noised ground-truth boxes (default 0: off)",
+    )
     parser.add_argument("--resume", action="store_true", help="continue the run folder's last checkpoint")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_cmd_train)
@@ -73,6 +79,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         device=args.device,
         progress=not args.no_progress,
         augment=args.augment,
+        denoise_groups=args.denoise_groups,
     )
     run = train(resolve_config(args.config), options, resume=args.resume)
     print(f"run folder: {run}")

@@ -20,6 +20,10 @@ The terms (each already multiplied by its ``LossWeights`` entry, summed over the
   box's (the nearest centre's, if several): sigmoid focal loss on every token's class scores
   and L1 of the offset from its predicted point to the box centre (metres), both per positive
   token. Counted once.
+- ``dn_cls``, ``dn_box`` (training with query denoising only, ``drivemamba.train.denoising``):
+  the denoising queries against their fixed targets, as StreamPETR's DN loss: focal loss over
+  every (non-padding) denoising query, the positives towards their box's class and the others
+  background, and L1 on the positives' encoded boxes, both per positive query.
 - ``map_cls``, ``map_pts``: map (MapTR). Instances are matched on focal cost plus point-wise
   L1 under the best point order of the ground truth (both directions of an open polyline;
   every cyclic shift and both directions of a closed one, i.e. one that ends where it starts,
@@ -64,6 +68,7 @@ from torchvision.ops import sigmoid_focal_loss
 
 from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.heads import to_unit
+from drivemamba.train.denoising import DenoisingQueries
 
 DIVIDER, PED_CROSSING, BOUNDARY = 0, 1, 2  # indices into MAP_CLASSES
 NUM_VEHICLE_CLASSES = 5  # DETECTION_CLASSES[:5]: car, truck, construction_vehicle, bus, trailer
@@ -133,6 +138,8 @@ class LossWeights:
 
     det_cls: float = 2.0
     det_box: float = 0.25
+    dn_cls: float = 2.0
+    dn_box: float = 0.25
     proposal_cls: float = 2.0
     proposal_offset: float = 0.25
     map_cls: float = 2.0
@@ -358,10 +365,14 @@ class DriveMambaLoss:
         self.weights = weights or LossWeights()
 
     def __call__(
-        self, outputs: Mapping[str, Tensor], targets: Sequence[FrameTargets | Mapping[str, Tensor]]
+        self,
+        outputs: Mapping[str, Tensor],
+        targets: Sequence[FrameTargets | Mapping[str, Tensor]],
+        denoising: DenoisingQueries | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """outputs: the model's (training mode: every block's ``block{i}.*``; otherwise the last
-        block's only); targets: one per batch row. Returns the total and the weighted terms
+        block's only); targets: one per batch row; denoising: the queries whose references the
+        model was given as ``denoise_ref``, if any. Returns the total and the weighted terms
         (detached)."""
         cfg, w = self.cfg, self.weights
         device = outputs["boxes"].device
@@ -382,6 +393,9 @@ class DriveMambaLoss:
                 terms[name] = terms[name] + value
             for name, value in self._planning(block, plan_gt, plan_valid, perception).items():
                 terms[name] = terms[name] + value
+            if denoising is not None:
+                dn_cls, dn_box = self._denoising(block, targets, denoising)
+                terms["dn_cls"], terms["dn_box"] = terms["dn_cls"] + dn_cls, terms["dn_box"] + dn_box
         if "depth_logits" in outputs:
             terms["depth"] = self._depth(outputs["depth_logits"], targets)
         if "proposal_logits" in outputs:
@@ -510,6 +524,31 @@ class DriveMambaLoss:
             "plan_boundary": boundary_loss(plan, plan_valid, map_points, perception["boundary_keep"]),
             "plan_direction": direction_loss(plan, plan_valid, map_points, perception["divider_keep"]),
         }
+
+    def _denoising(
+        self, block: dict[str, Tensor], targets: list[FrameTargets], queries: DenoisingQueries
+    ) -> tuple[Tensor, Tensor]:
+        """Focal loss of the denoising queries' classes and L1 of the positives' boxes, per
+        positive query (see ``drivemamba.train.denoising``)."""
+        logits, boxes = block["dn_logits"], block["dn_boxes"]  # [B, Nd, K], [B, Nd, 10]
+        target, positive = queries.target.to(logits.device), queries.positive.to(logits.device)
+        code_weights = boxes.new_tensor(BOX_CODE_WEIGHTS)
+        cls, box, positives = logits.sum() * 0.0, boxes.sum() * 0.0, 0
+        for b, gt in enumerate(targets):
+            real = (target[b] >= 0).nonzero().squeeze(1)
+            pos = (positive[b] & (target[b] >= 0)).nonzero().squeeze(1)
+            labels = torch.zeros_like(logits[b, real])
+            if len(pos):
+                where = positive[b, real].nonzero().squeeze(1)
+                labels[where, gt.labels[target[b, real[where]]]] = 1.0
+                gt_boxes = gt.boxes[target[b, pos]].float()
+                diff = (encode_boxes(boxes[b, pos]) - encode_boxes(gt_boxes)).abs()
+                box = box + (diff * code_weights).sum()
+                positives += len(pos)
+            cls = cls + sigmoid_focal_loss(
+                logits[b, real], labels, alpha=FOCAL_ALPHA, gamma=FOCAL_GAMMA, reduction="sum"
+            )
+        return cls / max(positives, 1), box / max(positives, 1)
 
     def _proposals(self, outputs: Mapping[str, Tensor], targets: list[FrameTargets]) -> tuple[Tensor, Tensor]:
         """Focal loss of the sensor tokens' class scores and L1 of the positives' centre offsets

@@ -11,6 +11,8 @@ holds frame t of every stream, so the memory state is carried from one batch to 
 - Optionally (``--augment``) the appendix's global augmentation: a random rotation, translation
   and flip of each frame's ego frame, applied to the targets with the camera extrinsics and the
   ego pose moved to match (``GlobalAugmentation``, ``augment``).
+- Optionally (``--denoise-groups G``) query denoising: G groups of agent queries started at
+  noised ground-truth centres, with fixed targets (``drivemamba.train.denoising``).
 - Several processes through torchrun (DDP): each trains its share of the streams.
 - The run folder (``--out RUN``):
 
@@ -41,6 +43,7 @@ from torch import Tensor, nn
 
 from drivemamba.model.config import CAN_BUS_FIELDS, VARIANTS, DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba
+from drivemamba.train.denoising import denoising_queries
 from drivemamba.train.losses import TERMS, DriveMambaLoss, FrameTargets
 
 CONFIG_FILE = "config.json"
@@ -72,6 +75,7 @@ class TrainOptions:
     device: str = "auto"
     progress: bool = True
     augment: bool = False  # GlobalAugmentation's defaults on every frame
+    denoise_groups: int = 0  # query denoising (drivemamba.train.denoising): groups of noised boxes, 0 = off
 
 
 # --- global augmentation (the paper's appendix) --------------------------------------------
@@ -401,8 +405,14 @@ class Trainer:
         lr = learning_rate(self.step, self.total_steps, options.lr, options.warmup_steps, options.min_lr_ratio)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        outputs, new_state = self.net(_to(batch["frame"], self.device), state)
-        total, terms = self.loss_fn(outputs, batch["targets"])
+        denoising = None
+        if options.denoise_groups:
+            generator = torch.Generator().manual_seed(options.seed * 1_000_033 + self.step * 103 + self.rank)
+            boxes = [FrameTargets.from_item(t).boxes for t in batch["targets"]]
+            denoising = denoising_queries(boxes, options.denoise_groups, self.model.cfg.detection_range, generator)
+        denoise_ref = None if denoising is None else denoising.ref.to(self.device)
+        outputs, new_state = self.net(_to(batch["frame"], self.device), state, denoise_ref)
+        total, terms = self.loss_fn(outputs, batch["targets"], denoising)
         self.optimizer.zero_grad(set_to_none=True)
         # A non-finite loss or gradient skips the update (the same on every process: DDP
         # averages the gradients, so a NaN anywhere reaches every process's norm).
