@@ -11,6 +11,12 @@ read the object's class, size and centre from the sensor tokens around a referen
 matching in the way. The queries exist only in training (``DriveMamba.forward(...,
 denoise_ref=...)``); inference, export and serving do not change.
 
+Measured with the default model's recipe (nano, 3200 steps, the same data and seed), 10 groups:
+0.3 s more a step (1.47 to 1.76 s); detection mAP 0.003 -> 0.005, NDS 0.050 -> 0.064, L2 1.013
+-> 0.995 m, collisions 0.76% -> 0.79%, Driving Score 44.58 -> 44.72, so the default model trains
+with it. It did not teach the classes: a denoising query put 0.5 m from an object still answers
+"car" for every class (the README's "The default model").
+
 The noise follows StreamPETR's ``prepare_for_dn``: the centre moves by a uniform offset of up to
 half the box in each direction (``r * scale``, ``r`` uniform in [-1, 1]^2; here ``scale`` is at
 least ``MIN_NOISE_M``, so that cones and pedestrians also train queries a metre off, as the real
