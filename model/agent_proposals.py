@@ -25,7 +25,7 @@ import torch
 from torch import Tensor, nn
 
 from drivemamba.model.config import DriveMambaConfig
-from drivemamba.model.heads import FOCAL_PRIOR_BIAS, mlp_head
+from drivemamba.model.heads import FOCAL_PRIOR_BIAS, clamp_inside, mlp_head
 
 # The offsets run to a few metres (half an object, plus the depth's error): raw head outputs are
 # O(1), so they are in units of 2 m.
@@ -60,12 +60,7 @@ class AgentProposals(nn.Module):
         index = logits.detach().amax(dim=-1).topk(cfg.num_agent_queries, dim=1).indices  # [B, K]
         centre = (points[..., :2] + offsets).detach()
         reference = centre.gather(1, index.unsqueeze(-1).expand(-1, -1, 2))
-        x_min, x_max, y_min, y_max = cfg.detection_range
-        # Strictly inside the range: the heads refine references in inverse-sigmoid space.
-        margin = 1e-3 * (x_max - x_min)
-        low = reference.new_tensor([x_min + margin, y_min + margin])
-        high = reference.new_tensor([x_max - margin, y_max - margin])
-        reference = torch.maximum(torch.minimum(reference, high), low)
+        reference = clamp_inside(reference, cfg.detection_range)
         chosen = tokens.gather(1, index.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
         return {
             "logits": logits,

@@ -118,12 +118,7 @@ class DecoderBlock(nn.Module):
         grid = scan_orders.BevGrid(cfg.bev_grid, cfg.bev_grid, *cfg.bev_scan_range)
         n_interp = cfg.trajectory_points
         if self.vcl is not None:
-            with section("serialisation"):
-                tokens = torch.cat([task, sensor["tokens"]], dim=1)
-                pos = torch.cat([task_pos, sensor["pos"]], dim=1)
-                xy = torch.cat([task_xy, sensor["points"][..., :2]], dim=1)
-                perm = scan_orders.scan_order(self.vcl_order, xy, waypoints=waypoint_xy, grid=grid, n_interp=n_interp)
-            task = self._scan("vcl", self.vcl, tokens, pos, perm, None)[:, :n_task]
+            task = self._view_correspondence(task, task_pos, task_xy, waypoint_xy, sensor)
         if self.ltf is not None and memory is not None:
             with section("serialisation"):
                 tokens = torch.cat([task, memory["content"]], dim=1)
@@ -139,10 +134,7 @@ class DecoderBlock(nn.Module):
                     self.trm_order, task_xy, waypoints=waypoint_xy, grid=grid, n_interp=n_interp
                 )
             task = self._scan("trm", self.trm, task, task_pos, perm, None)
-        if self.ffn is not None:
-            with section("ffn"):
-                task = task + self.ffn(self.ffn_norm(task + task_pos))
-        return task
+        return self._feed_forward(task, task_pos)
 
     def denoise(
         self, queries: Tensor, pos: Tensor, xy: Tensor, waypoint_xy: Tensor, sensor: dict[str, Tensor]
@@ -153,19 +145,31 @@ class DecoderBlock(nn.Module):
         the task tokens' sequence the real queries would read the denoising queries, which sit
         at ground-truth boxes. Here they read the sensor tokens as a real query does, and no
         real query reads them."""
-        n = queries.shape[1]
         if self.vcl is not None:
-            grid = scan_orders.BevGrid(self.cfg.bev_grid, self.cfg.bev_grid, *self.cfg.bev_scan_range)
-            tokens = torch.cat([queries, sensor["tokens"]], dim=1)
-            tokens_pos = torch.cat([pos, sensor["pos"]], dim=1)
-            tokens_xy = torch.cat([xy, sensor["points"][..., :2]], dim=1)
+            queries = self._view_correspondence(queries, pos, xy, waypoint_xy, sensor)
+        return self._feed_forward(queries, pos)
+
+    def _view_correspondence(
+        self, task: Tensor, task_pos: Tensor, task_xy: Tensor, waypoint_xy: Tensor, sensor: dict[str, Tensor]
+    ) -> Tensor:
+        """The VCL layer: the task tokens serialised with the sensor tokens by BEV position;
+        returns the updated task tokens (the sensor tokens' outputs are not kept)."""
+        cfg, n_task = self.cfg, task.shape[1]
+        with section("serialisation"):
+            grid = scan_orders.BevGrid(cfg.bev_grid, cfg.bev_grid, *cfg.bev_scan_range)
+            tokens = torch.cat([task, sensor["tokens"]], dim=1)
+            pos = torch.cat([task_pos, sensor["pos"]], dim=1)
+            xy = torch.cat([task_xy, sensor["points"][..., :2]], dim=1)
             perm = scan_orders.scan_order(
-                self.vcl_order, tokens_xy, waypoints=waypoint_xy, grid=grid, n_interp=self.cfg.trajectory_points
+                self.vcl_order, xy, waypoints=waypoint_xy, grid=grid, n_interp=cfg.trajectory_points
             )
-            queries = self._scan("vcl", self.vcl, tokens, tokens_pos, perm, None)[:, :n]
-        if self.ffn is not None:
-            queries = queries + self.ffn(self.ffn_norm(queries + pos))
-        return queries
+        return self._scan("vcl", self.vcl, tokens, pos, perm, None)[:, :n_task]
+
+    def _feed_forward(self, task: Tensor, task_pos: Tensor) -> Tensor:
+        if self.ffn is None:
+            return task
+        with section("ffn"):
+            return task + self.ffn(self.ffn_norm(task + task_pos))
 
 
 class DriveMamba(nn.Module):

@@ -44,6 +44,16 @@ def from_unit(unit: Tensor, xy_range: tuple[float, float, float, float]) -> Tens
     return unit * unit.new_tensor([x_max - x_min, y_max - y_min]) + unit.new_tensor([x_min, y_min])
 
 
+def clamp_inside(xy: Tensor, xy_range: tuple[float, float, float, float]) -> Tensor:
+    """Points [..., 2] (metres) clamped strictly inside the range (by 0.1% of its x extent), as
+    references must be: the heads refine them in inverse-sigmoid space."""
+    x_min, x_max, y_min, y_max = xy_range
+    margin = 1e-3 * (x_max - x_min)
+    low = xy.new_tensor([x_min + margin, y_min + margin])
+    high = xy.new_tensor([x_max - margin, y_max - margin])
+    return torch.maximum(torch.minimum(xy, high), low)
+
+
 class TaskHeads(nn.Module):
     """Detection, motion, map and planning heads of one decoder block."""
 

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from drivemamba.model.heads import clamp_inside
+
 POSITIVE_RADIUS = 0.75
 MIN_NOISE_M = 1.0
 MAX_QUERIES = 200  # per frame: groups shrink for crowded batches to keep the sequence short
@@ -65,9 +67,6 @@ def denoising_queries(
     ref = torch.zeros(len(boxes), n, 2)
     target = torch.full((len(boxes), n), -1, dtype=torch.long)
     positive = torch.zeros(len(boxes), n, dtype=torch.bool)
-    x_min, x_max, y_min, y_max = detection_range
-    margin = 1e-3 * (x_max - x_min)  # strictly inside: the heads refine in inverse-sigmoid space
-    low, high = torch.tensor([x_min + margin, y_min + margin]), torch.tensor([x_max - margin, y_max - margin])
     for b, frame_boxes in enumerate(boxes):
         k = len(frame_boxes)
         if not k:
@@ -78,7 +77,7 @@ def denoising_queries(
         half = 0.5 * torch.stack([box[:, 4] * cos + box[:, 3] * sin, box[:, 4] * sin + box[:, 3] * cos], dim=-1)
         scale = half.clamp(min=MIN_NOISE_M).repeat(groups, 1)  # [groups * k, 2]
         r = torch.rand(groups * k, 2, generator=generator) * 2 - 1
-        ref[b, : groups * k] = torch.maximum(torch.minimum(box[:, :2].repeat(groups, 1) + r * scale, high), low)
+        ref[b, : groups * k] = clamp_inside(box[:, :2].repeat(groups, 1) + r * scale, detection_range)
         target[b, : groups * k] = torch.arange(k).repeat(groups)
         positive[b, : groups * k] = r.norm(dim=-1) <= POSITIVE_RADIUS
     return DenoisingQueries(ref, target, positive)

@@ -536,11 +536,11 @@ class DriveMambaLoss:
         cls, box, positives = logits.sum() * 0.0, boxes.sum() * 0.0, 0
         for b, gt in enumerate(targets):
             real = (target[b] >= 0).nonzero().squeeze(1)
-            pos = (positive[b] & (target[b] >= 0)).nonzero().squeeze(1)
+            where = positive[b, real].nonzero().squeeze(1)  # the positives among the real queries
+            pos = real[where]
             labels = torch.zeros_like(logits[b, real])
             if len(pos):
-                where = positive[b, real].nonzero().squeeze(1)
-                labels[where, gt.labels[target[b, real[where]]]] = 1.0
+                labels[where, gt.labels[target[b, pos]]] = 1.0
                 gt_boxes = gt.boxes[target[b, pos]].float()
                 diff = (encode_boxes(boxes[b, pos]) - encode_boxes(gt_boxes)).abs()
                 box = box + (diff * code_weights).sum()
