@@ -7,9 +7,11 @@ tests build their in-process reference with the same function, so both sides hol
 weights.
 
 The embedded default (no source given) is the package's trained nano checkpoint
-(``model.checkpoint.default_checkpoint()``). Checkpoints and variants run on PyTorch by default:
-on this project's CPUs eager PyTorch with the native scan is faster than onnxruntime for nano
-(``drivemamba bench runtimes``). ``runtime="onnx"`` exports them once into the cache
+(``model.checkpoint.default_checkpoint()``). Checkpoints and variants run on PyTorch by default,
+although for one stream onnxruntime with the fused scan is faster (nano: 1.21-1.24x,
+``drivemamba bench runtimes``): an exported graph has a fixed batch, so the cached export
+(batch 1) would serve every frame alone, where PyTorch runs up to ``max_batch`` streams'
+frames in one step. ``runtime="onnx"`` exports them once into the cache
 (``export.onnx_export.cached_export``, the fused-scan graph) and serves that file.
 """
 
