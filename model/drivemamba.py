@@ -59,6 +59,8 @@ class DecoderBlock(nn.Module):
         super().__init__()
         self.cfg, self.index = cfg, index
         self.vcl_order, self.trm_order = _spatial_orders(cfg, index)
+        # the BEV grid every cell-based order of this block serialises on
+        self.grid = scan_orders.BevGrid(cfg.bev_grid, cfg.bev_grid, *cfg.bev_scan_range)
         n_layers = 3 * cfg.num_layers  # Mamba's out_proj rescaling counts every residual layer
 
         def layer() -> BiMambaBlock:
@@ -115,7 +117,6 @@ class DecoderBlock(nn.Module):
         """task [B, Nt, C] content, task_pos [B, Nt, C], task_xy [B, Nt, 2] (detached references),
         waypoint_xy [B, Tw, 2] (the current plan); returns the updated task tokens."""
         cfg, n_task = self.cfg, task.shape[1]
-        grid = scan_orders.BevGrid(cfg.bev_grid, cfg.bev_grid, *cfg.bev_scan_range)
         n_interp = cfg.trajectory_points
         if self.vcl is not None:
             task = self._view_correspondence(task, task_pos, task_xy, waypoint_xy, sensor)
@@ -126,12 +127,12 @@ class DecoderBlock(nn.Module):
                 xy = torch.cat([task_xy, memory["position"][..., :2]], dim=1)
                 valid = torch.cat([torch.ones_like(task[..., 0], dtype=torch.bool), memory["valid"]], dim=1)
                 frame = torch.cat([torch.zeros_like(task[..., 0], dtype=torch.long), memory["frame"]], dim=1)
-                perm = scan_orders.scan_order(cfg.temporal_scan, xy, valid, frame=frame, grid=grid)
+                perm = scan_orders.scan_order(cfg.temporal_scan, xy, valid, frame=frame, grid=self.grid)
             task = self._scan("ltf", self.ltf, tokens, pos, perm, valid)[:, :n_task]
         if self.trm is not None:
             with section("serialisation"):
                 perm = scan_orders.scan_order(
-                    self.trm_order, task_xy, waypoints=waypoint_xy, grid=grid, n_interp=n_interp
+                    self.trm_order, task_xy, waypoints=waypoint_xy, grid=self.grid, n_interp=n_interp
                 )
             task = self._scan("trm", self.trm, task, task_pos, perm, None)
         return self._feed_forward(task, task_pos)
@@ -156,12 +157,11 @@ class DecoderBlock(nn.Module):
         returns the updated task tokens (the sensor tokens' outputs are not kept)."""
         cfg, n_task = self.cfg, task.shape[1]
         with section("serialisation"):
-            grid = scan_orders.BevGrid(cfg.bev_grid, cfg.bev_grid, *cfg.bev_scan_range)
             tokens = torch.cat([task, sensor["tokens"]], dim=1)
             pos = torch.cat([task_pos, sensor["pos"]], dim=1)
             xy = torch.cat([task_xy, sensor["points"][..., :2]], dim=1)
             perm = scan_orders.scan_order(
-                self.vcl_order, xy, waypoints=waypoint_xy, grid=grid, n_interp=cfg.trajectory_points
+                self.vcl_order, xy, waypoints=waypoint_xy, grid=self.grid, n_interp=cfg.trajectory_points
             )
         return self._scan("vcl", self.vcl, tokens, pos, perm, None)[:, :n_task]
 
