@@ -63,6 +63,9 @@ class DriveMambaConfig:
     num_agent_queries: int = 900
     agent_query_init: str = "learned"
     plan_init: str = "zero"
+    # each block adds to the agent queries the image features at their references (not in the
+    # paper; drivemamba.model.image_sampling)
+    agent_image_sampling: bool = False
     num_map_instances: int = 125
     map_points: int = 20  # point-level map queries per instance
     num_waypoints: int = 6  # planning steps (and waypoint tokens), 0.5 s apart

@@ -12,7 +12,9 @@ the standardised CAN bus (Linear + ReLU) and waypoint tokens at the first block'
 origin, or (``plan_init = "constant_velocity"``, the nano model) the CAN bus's velocity held
 for 3 s, so that even the first block's trajectory-centric scan follows a real path and the
 planner learns a correction to it. Each decoder block runs three B-Mamba layers, each on its
-own serialised sequence (joint modelling):
+own serialised sequence (joint modelling), after (``agent_image_sampling``, the nano model; not
+in the paper) each agent query has added the image features where its reference projects into
+the cameras (``image_sampling``):
 
 1. view correspondence learning (VCL): task tokens with the sensor tokens;
 2. long-term temporal fusion (LTF): task tokens with the memory's tokens (MLN-conditioned);
@@ -38,6 +40,7 @@ from drivemamba.model.config import CAN_BUS_FIELDS, PLAN_STEP_S, DriveMambaConfi
 from drivemamba.model.contract import check, frame_spec, state_spec
 from drivemamba.model.embeddings import AGENT, EGO, MAP, SENSOR, PositionEmbedding
 from drivemamba.model.heads import TaskHeads, from_unit
+from drivemamba.model.image_sampling import ImageSampling
 from drivemamba.model.image_tokens import ImageTokenizer
 from drivemamba.model.profiling import section
 
@@ -74,6 +77,7 @@ class DecoderBlock(nn.Module):
             )
 
         self.vcl = layer() if cfg.use_vcl else None
+        self.sampling = ImageSampling(cfg) if cfg.agent_image_sampling else None
         self.ltf = layer() if cfg.use_ltf else None
         self.trm = layer() if cfg.use_trm else None
         # Our choices where the paper is silent (they also bring the parameter counts to the
@@ -118,6 +122,11 @@ class DecoderBlock(nn.Module):
         waypoint_xy [B, Tw, 2] (the current plan); returns the updated task tokens."""
         cfg, n_task = self.cfg, task.shape[1]
         n_interp = cfg.trajectory_points
+        if self.sampling is not None:
+            n_agent = cfg.num_agent_queries
+            with section("sampling"):
+                agents = self.sampling(task[:, :n_agent], task_xy[:, :n_agent], sensor)
+            task = torch.cat([agents, task[:, n_agent:]], dim=1)
         if self.vcl is not None:
             task = self._view_correspondence(task, task_pos, task_xy, waypoint_xy, sensor)
         if self.ltf is not None and memory is not None:
@@ -146,6 +155,8 @@ class DecoderBlock(nn.Module):
         the task tokens' sequence the real queries would read the denoising queries, which sit
         at ground-truth boxes. Here they read the sensor tokens as a real query does, and no
         real query reads them."""
+        if self.sampling is not None:
+            queries = self.sampling(queries, xy, sensor)
         if self.vcl is not None:
             queries = self._view_correspondence(queries, pos, xy, waypoint_xy, sensor)
         return self._feed_forward(queries, pos)
@@ -259,6 +270,7 @@ class DriveMamba(nn.Module):
             sensor_xy = image["points"][..., :2]
             sensor_task = torch.full_like(sensor_xy[0, :, 0], SENSOR, dtype=torch.long)
             image["pos"] = self.position(sensor_xy, torch.zeros_like(sensor_xy[..., 0]), sensor_task)
+        image["intrinsics"], image["cam_to_ego"] = frame["intrinsics"], frame["cam_to_ego"]
 
         # memory seen from this frame, MLN-conditioned on motion (content and positions separately)
         memory = None

@@ -159,6 +159,7 @@ class ImageTokenizer(nn.Module):
         tokens = feats.view(batch, n_cam, -1, h * w).transpose(2, 3).reshape(batch, n_cam * h * w, -1)
         return {
             "tokens": tokens,  # [B, G, C]
+            "feature_maps": feats.view(batch, n_cam, -1, h, w),  # the same features, [B, Ncam, C, h, w]
             "points": points.reshape(batch, n_cam * h * w, 3),  # [B, G, 3] ego frame
             "depth": depth,  # [B, Ncam, h, w]
             "depth_logits": depth_logits.view(batch, n_cam, -1, h, w),

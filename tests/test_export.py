@@ -101,6 +101,11 @@ def test_onnxruntime_and_torch_agree_with_the_nano_models_plan_start_and_scan_ra
     assert_runtimes_agree(*exported("test", tmp_path_factory, **overrides), frames=3)
 
 
+def test_onnxruntime_and_torch_agree_with_the_agent_queries_sampling_the_images(tmp_path_factory):
+    # grid_sample (opset 16's GridSample) and the projection of the references into the cameras
+    assert_runtimes_agree(*exported("test", tmp_path_factory, agent_image_sampling=True), frames=3)
+
+
 @pytest.mark.slow
 def test_onnxruntime_and_torch_agree_for_nano(tmp_path_factory):
     assert_runtimes_agree(*exported("nano", tmp_path_factory))
