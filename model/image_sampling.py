@@ -12,7 +12,11 @@ to a few heights above the ground (``SAMPLE_HEIGHTS_M``), projected into every c
 the extrinsics, the stride-16 feature map is sampled bilinearly there, and the samples that fall
 inside an image in front of its camera are averaged, then normalised and projected into the
 query. It is a gather at a point, not attention: no query reads another, and a reference that
-no camera sees adds nothing. The paper's variants keep it off; ``nano`` turns it on.
+no camera sees adds nothing. Every variant keeps it off. Measured with the default model's
+recipe (README, "The default model"): the denoising queries get the sizes of small objects right
+and name 55% of pedestrians (0% without), but detection moves little (mAP 0.006, NDS 0.081
+against 0.005 and 0.064) and the run took 139 minutes on that day's machine, over the default
+model's 90-minute budget, so the default model does not use it.
 """
 
 from __future__ import annotations
