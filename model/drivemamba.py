@@ -12,9 +12,9 @@ the standardised CAN bus (Linear + ReLU) and waypoint tokens at the first block'
 origin, or (``plan_init = "constant_velocity"``, the nano model) the CAN bus's velocity held
 for 3 s, so that even the first block's trajectory-centric scan follows a real path and the
 planner learns a correction to it. Each decoder block runs three B-Mamba layers, each on its
-own serialised sequence (joint modelling), after (``agent_image_sampling``, the nano model; not
-in the paper) each agent query has added the image features where its reference projects into
-the cameras (``image_sampling``):
+own serialised sequence (joint modelling); with ``agent_image_sampling`` (an option, off in
+every variant; not in the paper) each agent query first adds the image features where its
+reference projects into the cameras (``image_sampling``):
 
 1. view correspondence learning (VCL): task tokens with the sensor tokens;
 2. long-term temporal fusion (LTF): task tokens with the memory's tokens (MLN-conditioned);
