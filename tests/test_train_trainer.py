@@ -8,7 +8,6 @@ import csv
 import itertools
 import json
 import math
-from dataclasses import replace
 
 import pytest
 import torch
@@ -199,24 +198,3 @@ def test_the_test_model_overfits_one_scene(tmp_path):
     assert len(losses) == frames * epochs
     first, last = sum(losses[:frames]) / frames, sum(losses[-frames:]) / frames  # one pass over the scene each
     assert last < first / 10, (first, last)  # issue 9's "down by 10x"
-
-
-def test_the_class_heads_can_learn_at_a_scaled_rate_and_nothing_else_does(folder, tmp_path):
-    torch.manual_seed(0)
-    model = DriveMamba(CFG)
-    names = {id(p): n for n, p in model.named_parameters()}
-    assert [g["lr_scale"] for g in parameter_groups(model, 0.01)] == [1.0, 1.0]
-    groups = parameter_groups(model, 0.01, class_head_lr_scale=10.0)
-    scaled = {names[id(p)] for g in groups if g["lr_scale"] == 10.0 for p in g["params"]}
-    assert scaled == {n for n in names.values() if ".det_cls." in f".{n}"}
-    assert {f"blocks.{i}.heads.det_cls.3.bias" for i in range(CFG.num_layers)} <= scaled
-    assert sum(len(g["params"]) for g in groups) == len(names)
-    # a scaled group keeps its weight decay rule: the head's biases and norms are spared
-    for g in groups:
-        assert all((g["weight_decay"] == 0.0) == (p.ndim <= 1) for p in g["params"] if ".det_cls." in names[id(p)])
-    # and a run's schedule sets each group's rate at its scale
-    options = TrainOptions(data=str(folder), out=str(tmp_path / "run"), max_steps=1, class_head_lr_scale=10.0)
-    trainer = Trainer(CFG, replace(options, progress=False))
-    trainer.run()
-    rates = {g["lr_scale"]: g["lr"] for g in trainer.optimizer.param_groups}
-    assert rates[1.0] > 0 and rates[10.0] == pytest.approx(10 * rates[1.0])

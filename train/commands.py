@@ -50,12 +50,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=0,
         help="query denoising: groups of agent queries at noised ground-truth boxes (default 0: off)",
     )
-    parser.add_argument(
-        "--class-head-lr-scale",
-        type=float,
-        default=1.0,
-        help="learning rate of the detection class heads / --lr (default 1)",
-    )
     parser.add_argument("--resume", action="store_true", help="continue the run folder's last checkpoint")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_cmd_train)
@@ -86,7 +80,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         augment=args.augment,
         denoise_groups=args.denoise_groups,
-        class_head_lr_scale=args.class_head_lr_scale,
     )
     run = train(resolve_config(args.config), options, resume=args.resume)
     print(f"run folder: {run}")

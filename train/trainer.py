@@ -76,7 +76,6 @@ class TrainOptions:
     progress: bool = True
     augment: bool = False  # GlobalAugmentation's defaults on every frame
     denoise_groups: int = 0  # query denoising (drivemamba.train.denoising): groups of noised boxes, 0 = off
-    class_head_lr_scale: float = 1.0  # the detection class heads' learning rate / lr (parameter_groups)
 
 
 # --- global augmentation (the paper's appendix) --------------------------------------------
@@ -194,32 +193,18 @@ def can_bus_statistics(dataset) -> tuple[Tensor, Tensor]:
     return values.mean(dim=0).float(), std.float()
 
 
-def parameter_groups(model: nn.Module, weight_decay: float, class_head_lr_scale: float = 1.0) -> list[dict]:
+def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
     """AdamW groups: weight decay for matrices and kernels; none for biases, norm weights (any
-    one-dimensional parameter) and parameters flagged ``_no_weight_decay``. Each group's
-    ``lr_scale`` multiplies the schedule's learning rate.
-
-    With ``class_head_lr_scale`` != 1 the detection class heads (every block's ``det_cls``) get
-    groups of their own at that scale. Why: measured on a model trained with the default recipe,
-    a linear probe on the features those heads read names a barrier 91% of the time while the
-    head calls 70% of barriers traffic cones, and it gives cars, trucks and buses the same
-    scores; under Adam a head's weights move at most about lr a step, so in 3200 steps the head
-    learns "vehicle or not" and little within the groups."""
-    groups: dict[tuple[bool, bool], list[nn.Parameter]] = {}
+    one-dimensional parameter) and parameters flagged ``_no_weight_decay``."""
+    decay, no_decay = [], []
     for name, param in model.named_parameters():
         if not param.requires_grad:
             continue
-        decay = not (getattr(param, "_no_weight_decay", False) or param.ndim <= 1 or name.endswith(".bias"))
-        class_head = class_head_lr_scale != 1.0 and ".det_cls." in f".{name}"
-        groups.setdefault((decay, class_head), []).append(param)
-    return [
-        {
-            "params": params,
-            "weight_decay": weight_decay if decay else 0.0,
-            "lr_scale": class_head_lr_scale if class_head else 1.0,
-        }
-        for (decay, class_head), params in sorted(groups.items(), key=lambda kv: (kv[0][1], not kv[0][0]))
-    ]
+        if getattr(param, "_no_weight_decay", False) or param.ndim <= 1 or name.endswith(".bias"):
+            no_decay.append(param)
+        else:
+            decay.append(param)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
 def learning_rate(step: int, total_steps: int, peak: float, warmup_steps: int = 0, min_ratio: float = 1e-3) -> float:
@@ -314,9 +299,7 @@ class Trainer:
             self.net = DistributedDataParallel(self.model, find_unused_parameters=True)
         self.loss_fn = DriveMambaLoss(cfg)
         self.optimizer = torch.optim.AdamW(
-            parameter_groups(self.model, options.weight_decay, options.class_head_lr_scale),
-            lr=options.lr,
-            weight_decay=options.weight_decay,
+            parameter_groups(self.model, options.weight_decay), lr=options.lr, weight_decay=options.weight_decay
         )
         self.dataset = DriveLogDataset(
             options.data,
@@ -421,7 +404,7 @@ class Trainer:
         state = reset_streams(self.state, initial, first)
         lr = learning_rate(self.step, self.total_steps, options.lr, options.warmup_steps, options.min_lr_ratio)
         for group in self.optimizer.param_groups:
-            group["lr"] = lr * group.get("lr_scale", 1.0)
+            group["lr"] = lr
         denoising = None
         if options.denoise_groups:
             generator = torch.Generator().manual_seed(options.seed * 1_000_033 + self.step * 103 + self.rank)
