@@ -14,9 +14,11 @@ inside an image in front of its camera are averaged, then normalised and project
 query. It is a gather at a point, not attention: no query reads another, and a reference that
 no camera sees adds nothing. Every variant keeps it off. Measured with the default model's
 recipe (README, "The default model"): the denoising queries get the sizes of small objects right
-and name 55% of pedestrians (0% without), but detection moves little (mAP 0.006, NDS 0.081
-against 0.005 and 0.064) and the run took 139 minutes on that day's machine, over the default
-model's 90-minute budget, so the default model does not use it.
+and name 55% of pedestrians (0% without; trucks and buses are still "car", most barriers
+"traffic_cone"), but detection moves little (mAP 0.006, NDS 0.081 against 0.005 and 0.064:
+the agent queries' boxes rarely land on the objects, README) and the run took 139 minutes on
+that day's machine, over the default model's 90-minute budget, so the default model does not
+use it.
 """
 
 from __future__ import annotations
