@@ -66,6 +66,10 @@ class DriveMambaConfig:
     # each block adds to the agent queries the image features at their references (not in the
     # paper; drivemamba.model.image_sampling)
     agent_image_sampling: bool = False
+    # None: the agent heads refine a box centre in inverse-sigmoid space over the detection range
+    # (the paper's, StreamPETR's); a value: the centre moves from its reference by the head's
+    # output times this many metres (drivemamba.model.heads.TaskHeads.detect)
+    agent_centre_step_m: float | None = None
     num_map_instances: int = 125
     map_points: int = 20  # point-level map queries per instance
     num_waypoints: int = 6  # planning steps (and waypoint tokens), 0.5 s apart
@@ -125,6 +129,8 @@ class DriveMambaConfig:
                 f"agent_query_init='proposals' chooses {self.num_agent_queries} agent queries from "
                 f"{self.num_sensor_tokens} sensor tokens: use fewer queries or more tokens"
             )
+        if self.agent_centre_step_m is not None and not self.agent_centre_step_m > 0:
+            raise ValueError(f"agent_centre_step_m must be positive or None, got {self.agent_centre_step_m}")
         if self.memory_topk > self.num_agent_queries:
             raise ValueError("memory_topk cannot exceed num_agent_queries")
 

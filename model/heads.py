@@ -62,7 +62,7 @@ class TaskHeads(nn.Module):
         self.cfg = cfg
         c = cfg.embed_dim
         self.det_cls = mlp_head(c, len(cfg.detection_classes))
-        self.det_reg = mlp_head(c, 10)  # dx, dy (logit space), z, log w, log l, log h, sin, cos, vx, vy
+        self.det_reg = mlp_head(c, 10)  # dx, dy (logit space or steps), z, log w, log l, log h, sin, cos, vx, vy
         self.mode_embedding = nn.Embedding(cfg.motion_modes, c)
         self.motion_reg = mlp_head(c, cfg.motion_steps * 2)  # per-step offsets, summed up
         self.motion_cls = mlp_head(c, 1)
@@ -84,9 +84,18 @@ class TaskHeads(nn.Module):
         regressed directly) and class logits [B, N, classes]."""
         cfg = self.cfg
         reg = self.det_reg(agents)
-        centre = from_unit(
-            (inverse_sigmoid(to_unit(agent_ref, cfg.detection_range)) + reg[..., :2]).sigmoid(), cfg.detection_range
-        )
+        if cfg.agent_centre_step_m is None:
+            centre = from_unit(
+                (inverse_sigmoid(to_unit(agent_ref, cfg.detection_range)) + reg[..., :2]).sigmoid(), cfg.detection_range
+            )
+        else:
+            # In inverse-sigmoid space one unit of output moves a centre mid-range by a quarter of
+            # the range (25.6 m over +-51.2 m), so a 0.5 m correction needs an output of 0.02
+            # and one Adam step (about lr times the input's size) moves the centre about as far:
+            # measured on the default recipe's model with agent_image_sampling, denoising queries
+            # started 0.5, 1 and 2 m from an object end 0.56, 0.99 and 1.93 m from it.
+            # In metres the same output is well scaled.
+            centre = clamp_inside(agent_ref + reg[..., :2] * cfg.agent_centre_step_m, cfg.detection_range)
         size = reg[..., 3:6].clamp(max=4.0).exp()
         yaw = torch.nn.functional.normalize(reg[..., 6:8], dim=-1, eps=1e-6)
         velocity = reg[..., 8:10] * VELOCITY_SCALE
