@@ -90,11 +90,10 @@ class TaskHeads(nn.Module):
             )
         else:
             # In inverse-sigmoid space one unit of output moves a centre mid-range by a quarter of
-            # the range (25.6 m over +-51.2 m), so a 0.5 m correction needs an output of 0.02
-            # and one Adam step (about lr times the input's size) moves the centre about as far:
-            # measured on the default recipe's model with agent_image_sampling, denoising queries
-            # started 0.5, 1 and 2 m from an object end 0.56, 0.99 and 1.93 m from it.
-            # In metres the same output is well scaled.
+            # the range (25.6 m over +-51.2 m), so a 0.5 m correction needs an output of 0.02,
+            # of the order of one Adam step (our reasoning). Measured on the recipe's model with
+            # agent_image_sampling: denoising queries started 0.5, 1 and 2 m from an object end
+            # 0.56, 0.99 and 1.93 m from it. In metres the same output is well scaled.
             centre = clamp_inside(agent_ref + reg[..., :2] * cfg.agent_centre_step_m, cfg.detection_range)
         size = reg[..., 3:6].clamp(max=4.0).exp()
         yaw = torch.nn.functional.normalize(reg[..., 6:8], dim=-1, eps=1e-6)

@@ -286,7 +286,6 @@ def test_agent_centres_move_by_metres_with_a_centre_step_and_by_logits_without()
         with torch.no_grad():
             heads.det_reg[-1].weight.zero_()
             heads.det_reg[-1].bias[:2] = offset
-        with torch.no_grad():
             boxes, _ = heads.detect(torch.randn(1, 2, cfg.embed_dim), ref)
         centres[step] = boxes[0, :, :2]
         # the rest of the box does not depend on how the centre is refined
