@@ -80,12 +80,31 @@ def submission_box(detection: Detection, sample_token: str, ego_to_global: np.nd
 
 def detection_submission(results: Mapping[str, FrameResult], dataset: DriveLogDataset) -> dict:
     """A nuScenes detection submission, ``{"meta": ..., "results": {token: [box, ...]}}``, of the
-    answers (best first, at most 500 boxes per sample)."""
+    answers, decoded as the paper's codebase decodes its queries (VAD's and DETR3D's NMS-free
+    coder: the top-k over the flattened query x class scores). Every detection stands for a box
+    of each class at that class's score (``class_scores``; an answer without them gives its
+    label only), and a sample's best 500 (detection, class) pairs are submitted, the devkit's
+    limit. Taking only each query's best class instead would leave a query that ranks "truck"
+    second out of the truck ranking altogether."""
     boxes = {}
     for token, result in results.items():
         pose = dataset.ego_to_global(token)
-        ranked = sorted(result.detections, key=lambda d: -d.score)[:MAX_BOXES_PER_SAMPLE]
-        boxes[token] = [submission_box(d, token, pose) for d in ranked]
+        pairs = [
+            (score, i, label)
+            for i, d in enumerate(result.detections)
+            for label, score in (d.class_scores or {d.label: d.score}).items()
+        ]
+        pairs.sort(key=lambda pair: (-pair[0], pair[1]))
+        placed: dict[int, dict] = {}  # one pose transform per detection, shared by its classes
+        boxes[token] = []
+        for score, i, label in pairs[:MAX_BOXES_PER_SAMPLE]:
+            if i not in placed:
+                placed[i] = submission_box(result.detections[i], token, pose)
+            speed = float(np.hypot(*result.detections[i].velocity[:2]))
+            attribute = attribute_name(label, speed)
+            boxes[token].append(
+                placed[i] | {"detection_name": label, "detection_score": float(score), "attribute_name": attribute}
+            )
     return {"meta": dict(SUBMISSION_META), "results": boxes}
 
 

@@ -2,6 +2,8 @@
 
 Scores: detections and map elements take the highest sigmoid class score and its class;
 those at or above ``score_threshold`` are kept, best first, at most ``top_k`` of each. A
+detection also carries every class's score (``class_scores``): a query that is unsure between
+"truck" and "car" says so, and a nuScenes submission ranks it under both (``drivemamba.eval``). A
 detection's forecast lists its motion modes by softmax probability, each trajectory moved from
 box-relative offsets into the ego frame. Numbers are rounded to ``DIGITS`` decimals (a tenth of
 a millimetre for positions), which keeps the JSON small.
@@ -52,6 +54,7 @@ def detections(outputs: Arrays, cfg: DriveMambaConfig, score_threshold: float, t
                 "query": int(q),
                 "label": cfg.detection_classes[label],
                 "score": round(float(scores[q, label]), DIGITS),
+                "class_scores": dict(zip(cfg.detection_classes, _round(scores[q]), strict=True)),
                 "center": _round(box[0:3]),
                 "size": _round(box[3:6]),
                 "yaw": round(float(np.arctan2(box[6], box[7])), DIGITS),

@@ -125,6 +125,9 @@ class Detection(BaseModel):
     query: int = Field(description="the agent query that made it")
     label: str
     score: float
+    class_scores: dict[str, float] | None = Field(
+        None, description="the sigmoid score of every detection class (label is the best)"
+    )
     center: list[float]
     size: list[float] = Field(description="w, l, h")
     yaw: float

@@ -97,6 +97,34 @@ def test_the_submission_holds_global_boxes_and_a_shifted_answer_scores_less(val_
     assert shifted["mAP"] < 0.5
 
 
+def test_the_submission_ranks_each_detection_under_every_class(val_set):
+    """Every box's true class scores 0.4 and a class the ground truth never holds 0.6: taking
+    each detection's best class only submits no true box (mAP 0); the (detection, class) pairs
+    rank each box under its true class too, best first, at most 500 per sample. (Not exactly
+    mAP 1: the devkit's precision at full recall counts the lower-scored boxes of other classes
+    put there after the last true one.)"""
+    answers = ground_truth_answers(val_set)
+    best_only = {}
+    for token, answer in answers.items():
+        for detection in answer.detections:
+            detection.class_scores = {name: 0.01 for name in DETECTION_CLASSES}
+            detection.class_scores |= {detection.label: 0.4, "trailer": 0.6}
+            detection.label, detection.score = "trailer", 0.6
+        best_only[token] = answer.model_copy(deep=True)
+        for detection in best_only[token].detections:
+            detection.class_scores = None
+    assert evaluate_results(best_only, val_set)["detection"]["mAP"] == 0.0
+    assert evaluate_results(answers, val_set)["detection"]["mAP"] > 0.98
+
+    crowded = next(a for a in answers.values() if len(a.detections) * len(DETECTION_CLASSES) > 10)
+    crowded.detections = crowded.detections * (500 // len(crowded.detections) + 1)  # > 500 pairs
+    token = next(t for t, a in answers.items() if a is crowded)
+    boxes = detection_submission({token: crowded}, val_set)["results"][token]
+    scores = [b["detection_score"] for b in boxes]
+    assert len(boxes) == 500 and scores == sorted(scores, reverse=True) and scores[0] == 0.6
+    assert {b["attribute_name"] for b in boxes if b["detection_name"] == "barrier"} <= {""}
+
+
 def test_answers_must_cover_whole_scenes(val_set):
     answers = ground_truth_answers(val_set)
     del answers[val_set.samples[1]]

@@ -72,7 +72,8 @@ def test_replay_gives_the_offline_evaluations_answers_and_metrics(server, eval_d
 
     submission = json.loads((out / "submission.json").read_text())
     assert set(submission["results"]) == set(offline.results)
-    assert all(len(boxes) == runtime.config.num_agent_queries for boxes in submission["results"].values())
+    pairs = runtime.config.num_agent_queries * len(runtime.config.detection_classes)  # (query, class)
+    assert all(len(boxes) == min(pairs, 500) for boxes in submission["results"].values())
     picture = cv2.imread(str(out / f"replay_{report['metrics']['scenes'][0]}.png"))
     assert picture is not None and picture.shape[0] > 64 * 2 and picture.shape[1] >= 4 * 160
 

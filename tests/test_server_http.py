@@ -171,6 +171,8 @@ def assert_answer_matches(answer: dict, out: dict, cfg) -> None:
         close([np.sin(d["yaw"]), np.cos(d["yaw"])], box[6:8] / np.hypot(*box[6:8]))
         close(d["score"], sigmoid(out["agent_logits"][q]).max())
         assert d["label"] == cfg.detection_classes[int(out["agent_logits"][q].argmax())]
+        assert list(d["class_scores"]) == list(cfg.detection_classes)
+        close(list(d["class_scores"].values()), sigmoid(out["agent_logits"][q]))
         for f in d["forecast"]:
             close(f["probability"], probabilities[q, f["mode"]])
             close(f["trajectory"], out["motion"][q, f["mode"]] + box[:2])
