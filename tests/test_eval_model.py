@@ -116,9 +116,8 @@ def test_the_submission_ranks_each_detection_under_every_class(val_set):
     assert evaluate_results(best_only, val_set)["detection"]["mAP"] == 0.0
     assert evaluate_results(answers, val_set)["detection"]["mAP"] > 0.98
 
-    crowded = next(a for a in answers.values() if len(a.detections) * len(DETECTION_CLASSES) > 10)
+    token, crowded = next((t, a) for t, a in answers.items() if a.detections)
     crowded.detections = crowded.detections * (500 // len(crowded.detections) + 1)  # > 500 pairs
-    token = next(t for t, a in answers.items() if a is crowded)
     boxes = detection_submission({token: crowded}, val_set)["results"][token]
     scores = [b["detection_score"] for b in boxes]
     assert len(boxes) == 500 and scores == sorted(scores, reverse=True) and scores[0] == 0.6

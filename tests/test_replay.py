@@ -15,7 +15,7 @@ import pytest
 from drivemamba.cli import main
 from drivemamba.data.dataset import DriveLogDataset
 from drivemamba.data.drives import drives
-from drivemamba.eval.evaluate import evaluate_results
+from drivemamba.eval.evaluate import MAX_BOXES_PER_SAMPLE, evaluate_results
 from drivemamba.eval.offline import predict
 from drivemamba.server.models import load_runtime
 from drivemamba.server.settings import ServerSettings
@@ -73,7 +73,7 @@ def test_replay_gives_the_offline_evaluations_answers_and_metrics(server, eval_d
     submission = json.loads((out / "submission.json").read_text())
     assert set(submission["results"]) == set(offline.results)
     pairs = runtime.config.num_agent_queries * len(runtime.config.detection_classes)  # (query, class)
-    assert all(len(boxes) == min(pairs, 500) for boxes in submission["results"].values())
+    assert all(len(boxes) == min(pairs, MAX_BOXES_PER_SAMPLE) for boxes in submission["results"].values())
     picture = cv2.imread(str(out / f"replay_{report['metrics']['scenes'][0]}.png"))
     assert picture is not None and picture.shape[0] > 64 * 2 and picture.shape[1] >= 4 * 160
 
