@@ -5,10 +5,10 @@
 #   docker run --rm -p 8000:8000 -p 8001:8001 drivemamba
 #   docker run --rm -p 8000:8000 -e DRIVEMAMBA_TOKEN=secret drivemamba    # any DRIVEMAMBA_* setting
 #
-# The install is the Makefile's (tests/test_dockerfile.py keeps the two from drifting apart):
+# The install is `make serve`'s (tests/test_dockerfile.py keeps the two from drifting apart):
 # torch and torchvision first, at the Makefile's versions (here from PyTorch's CPU index; the
-# Makefile finds the same releases on this machine's disk), then the package, with numpy pinned
-# as the project's environment pins it. The development extras ([dev]: pytest, ruff) stay out.
+# Makefile finds the same releases on this machine's wheel mirror), then the package with its
+# server extra only, with numpy pinned as the project's environment pins it.
 
 # -- the wheel of the package (the repository root is the package) ---------------------------
 FROM python:3.11-slim AS build
@@ -39,7 +39,9 @@ RUN pip install --index-url https://download.pytorch.org/whl/cpu \
         "torch==${TORCH_VERSION}" "torchvision==${TORCHVISION_VERSION}"
 
 COPY --from=build /wheels /wheels
-RUN pip install /wheels/drivemamba-*.whl "numpy==${NUMPY_VERSION}" "ml_dtypes<0.6" \
+# the wheel itself, then its server extra's requirements (pip takes the installed wheel for it)
+RUN pip install --no-deps /wheels/drivemamba-*.whl \
+    && pip install "drivemamba[server]" "numpy==${NUMPY_VERSION}" "ml_dtypes<0.6" \
     && rm -rf /wheels
 
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin drivemamba

@@ -9,22 +9,25 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import platform
 import sys
 from collections.abc import Sequence
 
 from drivemamba import __version__
 
-# The packages whose commands.py adds sub-commands, in the order --help lists them.
-COMMAND_MODULES = (
-    "drivemamba.data.commands",
-    "drivemamba.train.commands",
-    "drivemamba.eval.commands",
-    "drivemamba.export.commands",
-    "drivemamba.server.commands",
-    "drivemamba.clients.commands",
-    "drivemamba.bench.commands",
-)
+# The packages whose commands.py adds sub-commands, in the order --help lists them, with the
+# libraries their jobs need: a role's install (README "Install") leaves out the other roles'
+# libraries, and then their sub-commands are not offered.
+COMMAND_MODULES = {
+    "drivemamba.data.commands": ("highway_env",),
+    "drivemamba.train.commands": ("torch",),
+    "drivemamba.eval.commands": ("torch",),
+    "drivemamba.export.commands": ("torch", "onnx"),
+    "drivemamba.server.commands": ("torch", "fastapi", "pydantic_settings"),
+    "drivemamba.clients.commands": ("httpx",),
+    "drivemamba.bench.commands": ("torch",),
+}
 
 
 def _cmd_version(args: argparse.Namespace) -> int:
@@ -47,8 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     version = commands.add_parser("version", help="print the versions and the usable scan backends")
     version.set_defaults(func=_cmd_version)
-    for module_name in COMMAND_MODULES:
-        importlib.import_module(module_name).register(commands)
+    for module_name, libraries in COMMAND_MODULES.items():
+        if all(importlib.util.find_spec(name) is not None for name in libraries):
+            importlib.import_module(module_name).register(commands)
     return parser
 
 

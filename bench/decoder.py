@@ -55,7 +55,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from drivemamba.model.config import DriveMambaConfig
+from drivemamba.core.config import DriveMambaConfig
 
 KINDS = ("mamba", "attention")
 PAPER_SPEEDUP, PAPER_MEMORY_SAVING = 3.2, 0.688  # the paper's Fig. "comparisons" (GPU)

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import torch
 
-from drivemamba.model.config import DriveMambaConfig
+from drivemamba.core.config import DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba, example_frame
 from drivemamba.model.profiling import SectionTimer
 
-ORDER = ("backbone", "depth", "embeddings", "memory", "sampling", "serialisation", "vcl", "ltf", "trm", "ffn", "heads")
+ORDER = ("backbone", "depth", "embeddings", "memory", "serialisation", "vcl", "ltf", "trm", "ffn", "heads")
 
 
 def measure(variant: str, frames: int, warmup: int, **overrides) -> tuple[dict[str, float], float, int]:

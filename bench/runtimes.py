@@ -19,9 +19,9 @@ from pathlib import Path
 
 import torch
 
+from drivemamba.core.config import DriveMambaConfig
 from drivemamba.export.onnx_export import cached_export
 from drivemamba.export.runtime import OnnxRuntime, Runtime, TorchRuntime
-from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba, example_frame
 
 

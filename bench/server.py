@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from drivemamba.server.settings import ServerSettings
+from drivemamba.engine.settings import EngineSettings
 
 if TYPE_CHECKING:  # the client pulls in torch (its schemas): imported when the suite runs, not for --help
     from drivemamba.clients.loadtest import LevelResult
@@ -45,7 +45,7 @@ DEFAULT_STREAMS = (1, 2, 4, 8)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The suite's flags (``bench/commands.py`` adds ``--out`` and ``--threads``)."""
-    defaults = ServerSettings()
+    defaults = EngineSettings()
     parser.add_argument("--variant", default="nano", help="model variant with random weights (default nano)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random weights")
     parser.add_argument("--streams", type=int, nargs="+", default=list(DEFAULT_STREAMS), help="stream counts")
@@ -117,10 +117,10 @@ def wait_ready(url: str, process: subprocess.Popen, log_path: Path, timeout_s: f
 
 def in_process_fps(variant: str, seed: int, threads: int | None, duration_s: float, warmup_frames: int = 2) -> float:
     """Frames per second of the runtime stepping one stream back to back for ``duration_s``."""
+    from drivemamba.engine.models import load_runtime
     from drivemamba.model.drivemamba import example_frame
-    from drivemamba.server.models import load_runtime
 
-    runtime = load_runtime(ServerSettings(variant=variant, seed=seed, threads=threads))
+    runtime = load_runtime(EngineSettings(variant=variant, seed=seed, threads=threads))
     frames = [{n: t.numpy() for n, t in example_frame(runtime.config, 1, seed=k).items()} for k in range(4)]
     state = runtime.initial_state(1)
     for k in range(warmup_frames):

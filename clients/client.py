@@ -5,7 +5,7 @@
     result = stream.send(images, timestamp, ego_to_global, can_bus, command="straight")
     result.plan.trajectory, result.detections[0].forecast, result.memory.reset
 
-Results are the server's own pydantic models (``drivemamba.server.schemas.FrameResult``).
+Results are the server's own pydantic models (``drivemamba.core.schemas.FrameResult``).
 Errors raise ``ServerError`` with the server's status, code and message.
 
 Retries are made only where they are safe: a request that never reached the server (connect
@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import httpx
 import numpy as np
 
-from drivemamba.server.schemas import FrameResult
+from drivemamba.core.schemas import FrameResult
 
 RETRY_STATUSES = (429, 503)
 

@@ -44,8 +44,8 @@ import httpx
 import numpy as np
 
 from drivemamba.clients.client import AsyncDriveMambaClient, ServerError, encode_image
+from drivemamba.core.vocabulary import PLAN_STEP_S
 
-FRAME_STEP_S = 0.5  # simulated time between a stream's frames (the dataset's keyframe rate)
 SPEED_MPS = 8.0  # the simulated ego drives straight at this speed
 PERCENTILES = (50, 90, 95, 99)
 SPLIT = ("decode", "queue", "inference", "postprocess", "total")
@@ -82,7 +82,7 @@ def synthetic_images(cameras: Sequence[str], width: int, height: int, count: int
 
 def rig_for(cameras: Sequence[str], width: int, height: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """The nuScenes-like rig of ``data/rig.py`` for the model's cameras and image size."""
-    from drivemamba.data.rig import camera_rig
+    from drivemamba.core.rig import camera_rig
 
     rig = {cam.name: cam for cam in camera_rig(width, height)}
     missing = [name for name in cameras if name not in rig]
@@ -104,10 +104,10 @@ class StreamDriver:
     def next_meta(self) -> tuple[float, np.ndarray, np.ndarray]:
         """The next frame's timestamp, pose and CAN bus (speed, vx, then zeros), and advance."""
         pose = self.start.copy()
-        pose[:3, 3] += SPEED_MPS * FRAME_STEP_S * self.frames * pose[:3, 0]  # straight ahead
+        pose[:3, 3] += SPEED_MPS * PLAN_STEP_S * self.frames * pose[:3, 0]  # straight ahead
         can_bus = np.zeros(self.can_bus_dim)
         can_bus[: min(2, self.can_bus_dim)] = SPEED_MPS
-        timestamp = self.t0 + FRAME_STEP_S * self.frames
+        timestamp = self.t0 + PLAN_STEP_S * self.frames
         self.frames += 1
         return timestamp, pose, can_bus
 

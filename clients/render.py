@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from drivemamba.data.dataset import DETECTION_CLASSES, MAP_CLASSES
+from drivemamba.core.schemas import FrameResult
+from drivemamba.core.vocabulary import DETECTION_CLASSES, MAP_CLASSES
 from drivemamba.data.drives import Drive, camera_bytes
-from drivemamba.server.schemas import FrameResult
 
 MAX_COLUMNS = 6
 SHOW_SCORE = 0.3  # the server's default answer threshold: what a user of the server sees
@@ -25,21 +25,18 @@ BEV_HEIGHT = 200
 
 def answer_as_targets(result: FrameResult, score_threshold: float = SHOW_SCORE) -> dict:
     """An answer in the shape of ``DriveLogDataset`` targets (what ``show.draw_bev`` draws)."""
-    import torch
-
     kept = [d for d in result.detections if d.score >= score_threshold and d.label in DETECTION_CLASSES]
     boxes = [[*d.center, *d.size, np.sin(d.yaw), np.cos(d.yaw), *d.velocity] for d in kept]
     elements = [e for e in result.map if e.score >= score_threshold and e.label in MAP_CLASSES]
     plan = np.asarray(result.plan.trajectory, np.float32).reshape(-1, 2)
+    map_points = [np.asarray(e.points, np.float32) for e in elements]
     return {
-        "boxes": torch.tensor(np.asarray(boxes, np.float32).reshape(-1, 10)),
-        "labels": torch.tensor([DETECTION_CLASSES.index(d.label) for d in kept], dtype=torch.int64),
-        "map_points": torch.tensor(np.asarray([e.points for e in elements], np.float32).reshape(len(elements), -1, 2))
-        if elements
-        else torch.zeros((0, 2, 2)),
-        "map_labels": torch.tensor([MAP_CLASSES.index(e.label) for e in elements], dtype=torch.int64),
-        "ego_future": torch.tensor(plan),
-        "ego_future_valid": torch.ones(len(plan), dtype=torch.bool),
+        "boxes": np.asarray(boxes, np.float32).reshape(-1, 10),
+        "labels": np.array([DETECTION_CLASSES.index(d.label) for d in kept], np.int64),
+        "map_points": np.stack(map_points) if map_points else np.zeros((0, 2, 2), np.float32),
+        "map_labels": np.array([MAP_CLASSES.index(e.label) for e in elements], np.int64),
+        "ego_future": plan,
+        "ego_future_valid": np.ones(len(plan), bool),
     }
 
 
@@ -73,7 +70,7 @@ def render_scene(drive: Drive, results: Mapping[str, FrameResult], out: str | Pa
         encoded = np.frombuffer(camera_bytes(dataset, sample, dataset.cameras[c]), np.uint8)
         rgb = cv2.imdecode(encoded, cv2.IMREAD_COLOR)[..., ::-1]
         predicted = answer_as_targets(result)
-        image = draw_camera(rgb, intrinsics, cam_to_ego, predicted["boxes"].numpy(), predicted["labels"].tolist())
+        image = draw_camera(rgb, intrinsics, cam_to_ego, predicted["boxes"], predicted["labels"].tolist())
         width = image.shape[1]
         t = item["meta"]["timestamp"] - drive.first_timestamp
         memory = "reset" if result.memory.reset else f"memory {result.memory.frames}"

@@ -36,8 +36,8 @@ from pathlib import Path
 import httpx
 
 from drivemamba.clients.client import DriveMambaClient, ServerError
+from drivemamba.core.schemas import FrameResult
 from drivemamba.data.drives import Drive
-from drivemamba.server.schemas import FrameResult
 
 ANSWER_TOP_K = 500  # nuscenes-devkit's max_boxes_per_sample (the offline evaluation's too)
 

@@ -15,7 +15,7 @@ import json
 
 
 def _add_generate_arguments(parser: argparse.ArgumentParser) -> None:
-    from drivemamba.data.rig import DEFAULT_HEIGHT, DEFAULT_WIDTH
+    from drivemamba.core.rig import DEFAULT_HEIGHT, DEFAULT_WIDTH
     from drivemamba.data.world import SCENARIOS
 
     parser.add_argument("--out", required=True, help="folder to write (resumed if it holds a partial run)")
@@ -79,7 +79,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _add_generate_arguments(data_commands.add_parser("generate", help="generate a drive-log folder"))
     _add_generate_arguments(subparsers.add_parser("generate", help="generate a drive-log folder (= data generate)"))
 
-    from drivemamba.data.rig import DEFAULT_HEIGHT, DEFAULT_WIDTH
+    from drivemamba.core.rig import DEFAULT_HEIGHT, DEFAULT_WIDTH
 
     show = data_commands.add_parser("show", help="write a PNG of one sample: cameras with boxes, bird's-eye view")
     show.add_argument("--root", required=True, help="a nuScenes-format folder")

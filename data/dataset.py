@@ -1,10 +1,12 @@
-"""A torch Dataset over a nuScenes-format folder: frames in scene order, with their targets.
+"""The drive-log reader: a nuScenes-format folder as frames in scene order, with their targets.
 
 This module owns reading a drive-log folder (the generator's, or a real nuScenes download as
-far as its tables go) into the model's frame dictionaries (``drivemamba.model.contract``:
+far as its tables go) into the model's frame dictionaries (``drivemamba.core.contract``:
 images, intrinsics, cam_to_ego, ego_to_global, time_delta, can_bus, command) and the training
 targets, one keyframe per item, ordered by scene and time so that a stream of items is a
-drive. ``StreamBatchSampler`` cuts the scenes into B parallel streams for streaming training
+drive. Items are numpy arrays (torch tensors are made at the training boundary,
+``drivemamba.train.trainer``), so the client and the replay tool read logs without torch.
+``StreamBatchSampler`` cuts the scenes into B parallel streams for streaming training
 (StreamPETR-style: row b of every batch continues stream b; ``first_in_scene`` says where
 the memory must be reset).
 
@@ -38,22 +40,23 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
+from drivemamba.core.frame import build_frame
+from drivemamba.core.geometry import resample_polyline
+from drivemamba.core.rig import CAMERAS, DEFAULT_HEIGHT, DEFAULT_WIDTH
+from drivemamba.core.vocabulary import (
+    CAN_BUS_FIELDS,
+    DETECTION_CLASSES,
+    DETECTION_RANGE,
+    MAP_CLASSES,
+    MAP_POINTS,
+    MOTION_STEPS,
+)
 from drivemamba.data import nuscenes_format as nf
-from drivemamba.data.rig import CAMERA_NAMES, DEFAULT_HEIGHT, DEFAULT_WIDTH
 
 if TYPE_CHECKING:
     from nuscenes.nuscenes import NuScenes
 
-DETECTION_CLASSES = (
-    "car", "truck", "construction_vehicle", "bus", "trailer",
-    "barrier", "motorcycle", "bicycle", "pedestrian", "traffic_cone",
-)  # fmt: skip
-MAP_CLASSES = ("divider", "ped_crossing", "boundary")
-DETECTION_RANGE = (-51.2, 51.2, -51.2, 51.2)
-MAP_POINTS = 20
-MOTION_STEPS = 12
 
 
 def pose_matrix(rotation_wxyz: Sequence[float], translation: Sequence[float]) -> np.ndarray:
@@ -91,8 +94,9 @@ def fit_intrinsics(intrinsics: np.ndarray, width_in: int, height_in: int, width:
     return k
 
 
-class DriveLogDataset(torch.utils.data.Dataset):
-    """Keyframes of a nuScenes-format folder in scene order (a map-style torch Dataset).
+class DriveLogDataset:
+    """Keyframes of a nuScenes-format folder in scene order (map-style: ``len`` and ``[i]``, so a
+    torch DataLoader takes it as it is).
 
     ``split``: a name in the folder's ``splits.json`` or a predefined nuScenes split (None:
     every scene). ``width``/``height``: the image size the model takes.
@@ -105,7 +109,7 @@ class DriveLogDataset(torch.utils.data.Dataset):
         split: str | None = None,
         width: int = DEFAULT_WIDTH,
         height: int = DEFAULT_HEIGHT,
-        cameras: Sequence[str] = CAMERA_NAMES,
+        cameras: Sequence[str] = CAMERAS,
         load_depth: bool = False,
         nusc: NuScenes | None = None,
     ):
@@ -120,9 +124,7 @@ class DriveLogDataset(torch.utils.data.Dataset):
         self.extras = self._load_extras()
         scenes = sorted(self.nusc.scene, key=lambda s: s["name"])
         if split is not None:
-            from drivemamba.eval.metrics import split_sample_tokens
-
-            keep = {self.nusc.get("sample", t)["scene_token"] for t in split_sample_tokens(self.nusc, split)}
+            keep = {self.nusc.get("sample", t)["scene_token"] for t in nf.split_sample_tokens(self.nusc, split)}
             scenes = [s for s in scenes if s["token"] in keep]
         self.samples: list[str] = []
         self.scene_ranges: list[tuple[int, int]] = []
@@ -200,31 +202,29 @@ class DriveLogDataset(torch.utils.data.Dataset):
                 depths.append(self._depth(sd, calib))
 
         ego_future, ego_valid = self._ego_future(token, global_to_ego)
-        frame = {
-            "images": torch.from_numpy(np.stack(images)) if with_images else None,
-            "intrinsics": torch.tensor(np.stack(intrinsics), dtype=torch.float32),
-            "cam_to_ego": torch.tensor(np.stack(cam_to_ego), dtype=torch.float32),
-            "ego_to_global": torch.tensor(ego_to_global, dtype=torch.float32),
-            "time_delta": torch.tensor(time_delta, dtype=torch.float32),
-            "can_bus": torch.tensor(self._can_bus(token), dtype=torch.float32),
-            "command": torch.tensor(self._command(token, ego_future, ego_valid), dtype=torch.int64),
-        }
+        frame = build_frame(
+            images=np.stack(images) if with_images else None,
+            intrinsics=np.stack(intrinsics),
+            cam_to_ego=np.stack(cam_to_ego),
+            ego_to_global=ego_to_global,
+            time_delta=time_delta,
+            can_bus=self._can_bus(token),
+            command=self._command(token, ego_future, ego_valid),
+        )
         boxes, labels, motion, motion_valid = self._agents(sample, global_to_ego)
         map_points, map_labels = self._map(token)
         targets = {
-            "boxes": torch.tensor(np.array(boxes, np.float32)).reshape(-1, 10),
-            "labels": torch.tensor(np.array(labels, np.int64)),
-            "motion": torch.tensor(np.array(motion, np.float32)).reshape(-1, MOTION_STEPS, 2),
-            "motion_valid": torch.tensor(np.array(motion_valid, bool)).reshape(-1, MOTION_STEPS),
-            "ego_future": torch.tensor(ego_future, dtype=torch.float32),
-            "ego_future_valid": torch.tensor(ego_valid, dtype=torch.bool),
-            "map_points": torch.tensor(map_points, dtype=torch.float32).reshape(-1, MAP_POINTS, 2),
-            "map_labels": torch.tensor(np.array(map_labels, np.int64)),
+            "boxes": np.array(boxes, np.float32).reshape(-1, 10),
+            "labels": np.array(labels, np.int64),
+            "motion": np.array(motion, np.float32).reshape(-1, MOTION_STEPS, 2),
+            "motion_valid": np.array(motion_valid, bool).reshape(-1, MOTION_STEPS),
+            "ego_future": np.asarray(ego_future, np.float32),
+            "ego_future_valid": np.asarray(ego_valid, bool),
+            "map_points": np.asarray(map_points, np.float32).reshape(-1, MAP_POINTS, 2),
+            "map_labels": np.array(map_labels, np.int64),
         }
-        if not with_images:
-            del frame["images"]
         if self.load_depth:
-            targets["depth"] = torch.tensor(np.stack(depths), dtype=torch.float32)
+            targets["depth"] = np.stack(depths).astype(np.float32)
         meta = {
             "sample_token": token,
             "scene_token": sample["scene_token"],
@@ -272,7 +272,7 @@ class DriveLogDataset(torch.utils.data.Dataset):
         a, b = before or now, after or now
         dt = b[1] - a[1]
         if dt <= 0:
-            return np.zeros(len(nf.CAN_BUS_FIELDS))
+            return np.zeros(len(CAN_BUS_FIELDS))
         rotation = now[0][:3, :3].T
         velocity = rotation @ (b[0][:3, 3] - a[0][:3, 3]) / dt
         yaw = lambda m: math.atan2(m[1, 0], m[0, 0])  # noqa: E731
@@ -357,8 +357,6 @@ class DriveLogDataset(torch.utils.data.Dataset):
         return future, valid
 
     def _map(self, token: str) -> tuple[np.ndarray, list[int]]:
-        from drivemamba.eval.metrics import resample_polyline
-
         elements = self.extras.get("map_vectors", {}).get("samples", {}).get(token, [])
         points = [resample_polyline(np.asarray(e["points"]), MAP_POINTS) for e in elements]
         labels = [MAP_CLASSES.index(e["label"]) for e in elements]
@@ -374,13 +372,7 @@ def _read_rgb(path: Path) -> np.ndarray:
     return image[..., ::-1].copy()
 
 
-def collate_frames(items: Sequence[dict]) -> dict:
-    """Stack the frames of a batch (one item per stream); targets and meta stay lists."""
-    frame = {key: torch.stack([item["frame"][key] for item in items]) for key in items[0]["frame"]}
-    return {"frame": frame, "targets": [item["targets"] for item in items], "meta": [item["meta"] for item in items]}
-
-
-class StreamBatchSampler(torch.utils.data.Sampler):
+class StreamBatchSampler:
     """Batches of dataset indices for streaming training: the scenes are dealt out to
     ``batch_size`` streams (longest first, each to the stream with the fewest frames so far,
     after a seeded shuffle), and batch t holds frame t of every stream. Streams are cut to

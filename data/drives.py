@@ -69,7 +69,7 @@ def read_frame(dataset: DriveLogDataset, index: int) -> DriveFrame:
         sample_token=token,
         timestamp=sample["timestamp"] / 1e6,
         ego_to_global=dataset.ego_to_global(token),
-        can_bus=frame["can_bus"].numpy().astype(np.float64),
+        can_bus=frame["can_bus"].astype(np.float64),
         command=int(frame["command"]),
         images={camera: camera_bytes(dataset, sample, camera) for camera in dataset.cameras},
     )
@@ -116,8 +116,8 @@ def drives(dataset: DriveLogDataset, scenes: Sequence[str] | None = None) -> lis
         frame = first["frame"]
         rig = {
             camera: (
-                frame["intrinsics"][c].numpy().astype(np.float64),
-                frame["cam_to_ego"][c].numpy().astype(np.float64),
+                frame["intrinsics"][c].astype(np.float64),
+                frame["cam_to_ego"][c].astype(np.float64),
             )
             for c, camera in enumerate(dataset.cameras)
         }

@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from drivemamba.core.rig import CAMERAS, DEFAULT_HEIGHT, DEFAULT_WIDTH, Camera, camera_rig
+from drivemamba.core.vocabulary import CAN_BUS_FIELDS, COMMANDS, MAP_RANGE
 from drivemamba.data import nuscenes_format as nf
-from drivemamba.data.rig import CAMERA_NAMES, DEFAULT_HEIGHT, DEFAULT_WIDTH, Camera, camera_rig
 from drivemamba.data.world import (
     EGO_FUTURE_STEPS,
     EVENTS,
@@ -162,7 +163,7 @@ def build_scene(
     scene_token = nf.token(*key, "scene")
     log_token = nf.token(*key, "log")
     start_us = BASE_TIMESTAMP_US + index * 100_000_000
-    channels = [*CAMERA_NAMES, nf.LIDAR_NAME]
+    channels = [*CAMERAS, nf.LIDAR_NAME]
 
     tables: dict[str, list[dict]] = {name: [] for name in nf.TABLE_NAMES}
     extras: dict[str, dict] = {name: {} for name in EXTRA_FILES}
@@ -382,7 +383,7 @@ def _agent_future(log: SceneLog, i: int, track_id: int) -> dict:
 def assemble(out: Path, num_scenes: int, options: GenerateOptions) -> dict:
     """Merge the finished scenes' fragments into the tables, splits and extra files."""
     fragments = [json.loads((out / WORK_DIR / f"scene-{i:04d}.json").read_text()) for i in range(num_scenes)]
-    tables = nf.static_tables([f["log_token"] for f in fragments], list(CAMERA_NAMES), MAP_FILENAME)
+    tables = nf.static_tables([f["log_token"] for f in fragments], list(CAMERAS), MAP_FILENAME)
     for name in nf.TABLE_NAMES:
         tables.setdefault(name, [])
     extras: dict[str, dict] = {name: {} for name in EXTRA_FILES}
@@ -401,11 +402,12 @@ def assemble(out: Path, num_scenes: int, options: GenerateOptions) -> dict:
         _write_json(version_dir / f"{name}.json", tables[name])
     _write_json(version_dir / "splits.json", splits)
     _write_json(version_dir / "events.json", events)
-    _write_json(version_dir / "can_bus.json", {"fields": list(nf.CAN_BUS_FIELDS), "samples": extras["can_bus"]})
-    _write_json(version_dir / "command.json", {"names": list(nf.COMMAND_NAMES), "samples": extras["command"]})
+    _write_json(version_dir / "can_bus.json", {"fields": list(CAN_BUS_FIELDS), "samples": extras["can_bus"]})
+    _write_json(version_dir / "command.json", {"names": list(COMMANDS), "samples": extras["command"]})
     _write_json(version_dir / "ego_future.json", {"step_s": 0.5, "samples": extras["ego_future"]})
     _write_json(version_dir / "agent_future.json", {"step_s": 0.5, "annotations": extras["agent_future"]})
-    _write_json(version_dir / "map_vectors.json", {"range": nf.MAP_RANGE, "samples": extras["map_vectors"]})
+    map_range = {"x": MAP_RANGE[:2], "y": MAP_RANGE[2:]}
+    _write_json(version_dir / "map_vectors.json", {"range": map_range, "samples": extras["map_vectors"]})
     _write_json(version_dir / "depth.json", {"scale": 1.0 / nf.DEPTH_SCALE, "files": extras["depth"]})
     return summarize(events, num_samples=len(tables["sample"]), num_annotations=len(tables["sample_annotation"]))
 

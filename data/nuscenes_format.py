@@ -38,7 +38,8 @@ import math
 
 import numpy as np
 
-from drivemamba.data.world import CAN_BUS_FIELDS, EGO_FUTURE_STEPS, FUTURE_KEYFRAMES, OBJECT_CLASSES
+from drivemamba.core.vocabulary import MAP_RANGE
+from drivemamba.data.world import EGO_FUTURE_STEPS, FUTURE_KEYFRAMES, OBJECT_CLASSES
 
 VERSION = "v1.0-drivemamba"
 SPLIT_NAMES = ("synth_train", "synth_val")
@@ -46,8 +47,6 @@ LIDAR_NAME = "LIDAR_TOP"
 LIDAR_HEIGHT_M = 1.84
 DEPTH_SCALE = 256.0  # depth PNG value = metres * DEPTH_SCALE
 ANNOTATION_RADIUS_M = 70.0  # objects farther from the ego than this are not annotated
-MAP_RANGE = {"x": (-30.0, 30.0), "y": (-15.0, 15.0)}  # DESIGN.md: the paper's 60 m x 30 m
-COMMAND_NAMES = ("right", "left", "straight")
 COMMAND_THRESHOLD_M = 2.0
 
 VISIBILITY_LEVELS = (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100"))
@@ -144,7 +143,7 @@ def clip_map_lines(lines: list[tuple[str, np.ndarray]]) -> list[dict]:
     """Ego-frame polylines (label, [N, 2]) clipped to MAP_RANGE, as JSON-ready dicts."""
     from shapely.geometry import LineString, MultiLineString, box
 
-    area = box(MAP_RANGE["x"][0], MAP_RANGE["y"][0], MAP_RANGE["x"][1], MAP_RANGE["y"][1])
+    area = box(MAP_RANGE[0], MAP_RANGE[2], MAP_RANGE[1], MAP_RANGE[3])
     out = []
     for label, points in lines:
         if len(points) < 2:
@@ -157,22 +156,31 @@ def clip_map_lines(lines: list[tuple[str, np.ndarray]]) -> list[dict]:
     return out
 
 
+def split_sample_tokens(nusc, split: str) -> list[str]:
+    """The sample tokens of a split: a custom one from ``splits.json`` or a predefined one."""
+    from nuscenes.eval.common.loaders import get_samples_of_custom_split
+    from nuscenes.utils.splits import create_splits_scenes, is_predefined_split
+
+    if not is_predefined_split(split_name=split):
+        return get_samples_of_custom_split(split_name=split, nusc=nusc)
+    scenes = set(create_splits_scenes()[split])
+    return [s["token"] for s in nusc.sample if nusc.get("scene", s["scene_token"])["name"] in scenes]
+
+
 __all__ = [
     "ANNOTATION_RADIUS_M",
-    "CAN_BUS_FIELDS",
-    "COMMAND_NAMES",
     "DEPTH_SCALE",
     "EGO_FUTURE_STEPS",
     "FUTURE_KEYFRAMES",
     "LIDAR_HEIGHT_M",
     "LIDAR_NAME",
-    "MAP_RANGE",
     "SPLIT_NAMES",
     "TABLE_NAMES",
     "VERSION",
     "clip_map_lines",
     "driving_command",
     "rotation_quaternion",
+    "split_sample_tokens",
     "static_tables",
     "token",
     "visibility_token",

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from drivemamba.data.rig import Camera, yaw_rotation
+from drivemamba.core.rig import Camera, yaw_rotation
 from drivemamba.data.world import Keyframe, MapLine, SceneLog
 
 MAX_DEPTH_M = 250.0  # ground beyond this reads as "no depth" (0), like a lidar's range
@@ -380,7 +380,7 @@ def _camera_rays(camera: Camera) -> np.ndarray:
 
 def _projected_rect(box: RenderBox, world_to_cam: np.ndarray, camera: Camera):
     """The pixel rectangle (u0, v0, u1, v1) that holds the box's image, None if it is behind."""
-    from drivemamba.data.rig import box_corners
+    from drivemamba.core.rig import box_corners
 
     corners = box_corners(box.center, box.size, box.yaw) @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
     z = corners[:, 2]

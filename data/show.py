@@ -12,8 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from drivemamba.data.dataset import DETECTION_CLASSES, MAP_CLASSES, DriveLogDataset
-from drivemamba.data.rig import CAMERA_NAMES, box_corners
+from drivemamba.core.rig import CAMERAS, box_corners
+from drivemamba.core.vocabulary import DETECTION_CLASSES, MAP_CLASSES
+from drivemamba.data.dataset import DriveLogDataset
 
 # BGR colours per class.
 CLASS_COLOURS = {
@@ -69,15 +70,15 @@ def draw_bev(targets: dict, size: tuple[int, int], x_range: float = 32.0, y_rang
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
         return np.stack([width / 2 - xy[:, 1] * scale, height / 2 - xy[:, 0] * scale], axis=-1).round().astype(np.int32)
 
-    for points, label in zip(targets["map_points"].numpy(), targets["map_labels"].tolist(), strict=True):
+    for points, label in zip(targets["map_points"], targets["map_labels"].tolist(), strict=True):
         cv2.polylines(canvas, [to_px(points)], False, MAP_COLOURS[MAP_CLASSES[label]], 1, cv2.LINE_AA)
-    for box, label in zip(targets["boxes"].numpy(), targets["labels"].tolist(), strict=True):
+    for box, label in zip(targets["boxes"], targets["labels"].tolist(), strict=True):
         footprint = _box_corners(box)[[0, 2, 6, 4], :2]
         cv2.polylines(canvas, [to_px(footprint)], True, CLASS_COLOURS.get(DETECTION_CLASSES[label], (255, 255, 255)),
                       1, cv2.LINE_AA)  # fmt: skip
     ego = np.array([[2.4, 0.95], [2.4, -0.95], [-2.4, -0.95], [-2.4, 0.95]])
     cv2.fillPoly(canvas, [to_px(ego)], (230, 230, 230))
-    future = targets["ego_future"].numpy()[targets["ego_future_valid"].numpy()]
+    future = targets["ego_future"][targets["ego_future_valid"]]
     if len(future):
         path = to_px(np.concatenate([np.zeros((1, 2)), future]))
         cv2.polylines(canvas, [path], False, EGO_FUTURE_COLOUR, 2, cv2.LINE_AA)
@@ -92,11 +93,11 @@ def render_sample(dataset: DriveLogDataset, index: int) -> np.ndarray:
 
     item = dataset[index]
     frame, targets = item["frame"], item["targets"]
-    boxes, labels = targets["boxes"].numpy(), targets["labels"].tolist()
+    boxes, labels = targets["boxes"], targets["labels"].tolist()
     panels = {}
     for c, name in enumerate(dataset.cameras):
-        image = frame["images"][c].numpy().transpose(1, 2, 0)
-        panel = draw_camera(image, frame["intrinsics"][c].numpy(), frame["cam_to_ego"][c].numpy(), boxes, labels)
+        image = frame["images"][c].transpose(1, 2, 0)
+        panel = draw_camera(image, frame["intrinsics"][c], frame["cam_to_ego"][c], boxes, labels)
         cv2.putText(panel, name, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
         panels[name] = panel
     blank = np.zeros((dataset.height, dataset.width, 3), np.uint8)
@@ -116,7 +117,7 @@ def show(root: str | Path, out: str | Path, index: int = 0, version: str | None 
 
     from drivemamba.data.nuscenes_format import VERSION
 
-    dataset = DriveLogDataset(root, version=version or VERSION, cameras=CAMERA_NAMES, **dataset_options)
+    dataset = DriveLogDataset(root, version=version or VERSION, cameras=CAMERAS, **dataset_options)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out), render_sample(dataset, index))

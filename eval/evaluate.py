@@ -35,8 +35,8 @@ from drivemamba.eval.baselines import load_samples, score_plans
 from drivemamba.eval.metrics import MapElement, MotionSample, detection_metrics, map_ap, motion_metrics, scene_split
 
 if TYPE_CHECKING:
+    from drivemamba.core.schemas import Detection, FrameResult
     from drivemamba.data.dataset import DriveLogDataset
-    from drivemamba.server.schemas import Detection, FrameResult
 
 MAX_BOXES_PER_SAMPLE = 500  # nuscenes-devkit's detection_cvpr_2019 limit
 MOTION_SCORE_THRESHOLD = 0.3  # the server's default score_threshold
@@ -143,7 +143,7 @@ def evaluate_results(
     motion_score_threshold: float = MOTION_SCORE_THRESHOLD,
 ) -> dict:
     """The metrics of the answers (see the module's docstring) over the scenes they cover."""
-    from drivemamba.data.dataset import MAP_CLASSES
+    from drivemamba.core.vocabulary import MAP_CLASSES
 
     indices, scenes = _evaluated_indices(results, dataset)
     if not indices:
@@ -161,7 +161,7 @@ def evaluate_results(
         targets = dataset.item_without_images(index)["targets"]
         labels = targets["map_labels"].tolist()
         true_map.append(
-            [MapElement(MAP_CLASSES[c], p) for p, c in zip(targets["map_points"].numpy(), labels, strict=True)]
+            [MapElement(MAP_CLASSES[c], p) for p, c in zip(targets["map_points"], labels, strict=True)]
         )
 
     motion = motion_metrics(

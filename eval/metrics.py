@@ -34,19 +34,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from drivemamba.core.geometry import resample_polyline
+from drivemamba.core.vocabulary import EGO_SIZE_WLH, MAP_CLASSES, PLAN_STEP_S, VEHICLE_CLASSES
+from drivemamba.data.nuscenes_format import split_sample_tokens
+
 if TYPE_CHECKING:
     from nuscenes.eval.detection.data_classes import DetectionConfig
     from nuscenes.nuscenes import NuScenes
 
-PLAN_STEP_S = 0.5
 PLAN_HORIZONS_S = (1.0, 2.0, 3.0)
-EGO_SIZE_WL = (1.9, 4.8)  # the generated world's ego (width, length); nuScenes' is about 1.85 x 4.08
-MAP_CLASSES = ("divider", "ped_crossing", "boundary")
 MAP_THRESHOLDS_M = (0.5, 1.0, 1.5)
-MAP_NUM_POINTS = 20
 MOTION_MATCH_M = 1.0
 MOTION_MISS_M = 2.0
-VEHICLE_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "motorcycle", "bicycle")
 
 
 # --- planning ---------------------------------------------------------------------------------------
@@ -132,7 +131,7 @@ def collision_rate(
     gt: np.ndarray,
     obstacles: Sequence[Obstacles],
     mask: np.ndarray | None = None,
-    ego_size_wl: tuple[float, float] = EGO_SIZE_WL,
+    ego_size_wl: tuple[float, float] = EGO_SIZE_WLH[:2],
 ) -> dict[str, float]:
     """Collision rate of planned trajectories [N, T, 2] against each sample's obstacles.
 
@@ -157,16 +156,6 @@ def collision_rate(
 
 
 # --- map --------------------------------------------------------------------------------------------
-
-
-def resample_polyline(points: np.ndarray, num_points: int = MAP_NUM_POINTS) -> np.ndarray:
-    """``num_points`` points [num_points, 2] evenly spaced by arc length along a polyline."""
-    points = np.asarray(points, np.float64)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    if arc[-1] <= 0:
-        return np.repeat(points[:1], num_points, axis=0)
-    s = np.linspace(0.0, arc[-1], num_points)
-    return np.stack([np.interp(s, arc, points[:, 0]), np.interp(s, arc, points[:, 1])], axis=-1)
 
 
 def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
@@ -337,17 +326,6 @@ def detection_config(classes: Sequence[str] | None = None) -> DetectionConfig:
             raise ValueError(f"not nuScenes detection classes: {sorted(unknown)}")
         config.class_names = [c for c in config.class_names if c in classes]
     return config
-
-
-def split_sample_tokens(nusc: NuScenes, split: str) -> list[str]:
-    """The sample tokens of a split: a custom one from ``splits.json`` or a predefined one."""
-    from nuscenes.eval.common.loaders import get_samples_of_custom_split
-    from nuscenes.utils.splits import create_splits_scenes, is_predefined_split
-
-    if not is_predefined_split(split_name=split):
-        return get_samples_of_custom_split(split_name=split, nusc=nusc)
-    scenes = set(create_splits_scenes()[split])
-    return [s["token"] for s in nusc.sample if nusc.get("scene", s["scene_token"])["name"] in scenes]
 
 
 @contextlib.contextmanager

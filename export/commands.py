@@ -8,9 +8,9 @@ import argparse
 def _export(args: argparse.Namespace) -> int:
     import torch
 
+    from drivemamba.core.config import DriveMambaConfig
     from drivemamba.export.onnx_export import export_onnx
     from drivemamba.model.checkpoint import default_checkpoint, load_checkpoint
-    from drivemamba.model.config import DriveMambaConfig
     from drivemamba.model.drivemamba import DriveMamba
 
     if args.checkpoint:

@@ -1,7 +1,7 @@
 """Export of the whole per-frame step to ONNX: images and memory in, outputs and memory out.
 
 The graph's inputs are the frame's tensors then the state's, in the order of
-``drivemamba.model.contract``; its outputs are the model outputs then the next state, named
+``drivemamba.core.contract``; its outputs are the model outputs then the next state, named
 ``next_<state name>``. Camera count, resolution and batch size are fixed per export. Float64
 timestamps stay outside: the graph takes ``time_delta`` in float32.
 
@@ -27,8 +27,8 @@ import torch
 from torch import Tensor, nn
 
 from drivemamba import __version__
-from drivemamba.model.config import DriveMambaConfig
-from drivemamba.model.contract import frame_spec, names, output_spec, state_spec
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.core.contract import frame_spec, names, output_spec, state_spec
 from drivemamba.model.drivemamba import DriveMamba, example_frame
 
 OPSET = 18

@@ -8,7 +8,7 @@
   torch.compile as an option.
 
 The server and the clients use only this interface. Tensors cross it as numpy arrays keyed by
-the contract's names (``drivemamba.model.contract``).
+the contract's names (``drivemamba.core.contract``).
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from drivemamba.model.config import DriveMambaConfig
-from drivemamba.model.contract import frame_spec, names, output_spec, state_spec
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.core.contract import frame_spec, names, output_spec, state_spec
 from drivemamba.model.drivemamba import DriveMamba, example_frame
 
 Arrays = dict[str, np.ndarray]
@@ -51,7 +51,7 @@ class Runtime(ABC):
     def initial_state(self, batch_size: int) -> Arrays:
         """Empty memory for new streams."""
         cfg = self.config
-        state = {s.name: np.zeros(s.concrete_shape(batch_size), dtype=_numpy_dtype(s.dtype)) for s in state_spec(cfg)}
+        state = {s.name: np.zeros(s.concrete_shape(batch_size), dtype=s.dtype) for s in state_spec(cfg)}
         state["memory_pose"][:] = np.eye(4, dtype=np.float32)
         return state
 
@@ -71,10 +71,6 @@ class Runtime(ABC):
             _, state = self.step(frame, state)
             seconds = time.perf_counter() - start
         return seconds
-
-
-def _numpy_dtype(dtype: torch.dtype) -> np.dtype:
-    return torch.empty(0, dtype=dtype).numpy().dtype
 
 
 class OnnxRuntime(Runtime):

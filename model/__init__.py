@@ -2,8 +2,8 @@
 layer (``bimamba``), the scan orders, tokens, memory, heads and the model itself (``drivemamba``),
 with its input/output contract (``contract``) and variants (``config``)."""
 
+from drivemamba.core.config import DriveMambaConfig
 from drivemamba.model.bimamba import BiMamba, BiMambaBlock
-from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba, example_frame
 from drivemamba.model.ssm import available_backends, selective_scan
 

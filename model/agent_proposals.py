@@ -24,7 +24,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from drivemamba.model.config import DriveMambaConfig
+from drivemamba.core.config import DriveMambaConfig
 from drivemamba.model.heads import FOCAL_PRIOR_BIAS, clamp_inside, mlp_head
 
 # The offsets run to a few metres (half an object, plus the depth's error): raw head outputs are

@@ -48,9 +48,9 @@ def causal_conv1d_silu(x: Tensor, conv: nn.Conv1d, backend: str, reverse: bool =
     if backend == "auto":
         backend = ssm._auto_backend(x)
     if backend == "fused_op":
-        from drivemamba.export import fused_scan
+        from drivemamba.model import fused_ops
 
-        return fused_scan.causal_conv1d_silu_op(x, conv.weight, conv.bias, reverse)
+        return fused_ops.causal_conv1d_silu_op(x, conv.weight, conv.bias, reverse)
     needs_grad = torch.is_grad_enabled() and (x.requires_grad or conv.weight.requires_grad)
     if backend == "native" and not needs_grad:
         from drivemamba.model import ssm_native

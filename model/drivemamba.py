@@ -3,7 +3,7 @@
 One call processes one frame of a batch of streams::
 
     state = model.initial_state(batch_size)
-    outputs, state = model(frame, state)           # names and shapes: drivemamba.model.contract
+    outputs, state = model(frame, state)           # names and shapes: drivemamba.core.contract
 
 The frame's images become sensor tokens with depth-based 3D points (``image_tokens``); the task
 tokens are learnable agent and point-level map queries with reference points spread over the
@@ -12,9 +12,7 @@ the standardised CAN bus (Linear + ReLU) and waypoint tokens at the first block'
 origin, or (``plan_init = "constant_velocity"``, the nano model) the CAN bus's velocity held
 for 3 s, so that even the first block's trajectory-centric scan follows a real path and the
 planner learns a correction to it. Each decoder block runs three B-Mamba layers, each on its
-own serialised sequence (joint modelling); with ``agent_image_sampling`` (an option, off in
-every variant; not in the paper) each agent query first adds the image features where its
-reference projects into the cameras (``image_sampling``):
+own serialised sequence (joint modelling):
 
 1. view correspondence learning (VCL): task tokens with the sensor tokens;
 2. long-term temporal fusion (LTF): task tokens with the memory's tokens (MLN-conditioned);
@@ -32,15 +30,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.core.contract import check, frame_spec, state_spec
+from drivemamba.core.vocabulary import CAN_BUS_FIELDS, PLAN_STEP_S
 from drivemamba.model import memory as memory_ops
 from drivemamba.model import scan_orders
 from drivemamba.model.agent_proposals import AgentProposals
 from drivemamba.model.bimamba import BiMambaBlock
-from drivemamba.model.config import CAN_BUS_FIELDS, PLAN_STEP_S, DriveMambaConfig
-from drivemamba.model.contract import check, frame_spec, state_spec
 from drivemamba.model.embeddings import AGENT, EGO, MAP, SENSOR, PositionEmbedding
 from drivemamba.model.heads import TaskHeads, from_unit
-from drivemamba.model.image_sampling import ImageSampling
 from drivemamba.model.image_tokens import ImageTokenizer
 from drivemamba.model.profiling import section
 
@@ -77,7 +75,6 @@ class DecoderBlock(nn.Module):
             )
 
         self.vcl = layer() if cfg.use_vcl else None
-        self.sampling = ImageSampling(cfg) if cfg.agent_image_sampling else None
         self.ltf = layer() if cfg.use_ltf else None
         self.trm = layer() if cfg.use_trm else None
         # Our choices where the paper is silent (they also bring the parameter counts to the
@@ -122,11 +119,6 @@ class DecoderBlock(nn.Module):
         waypoint_xy [B, Tw, 2] (the current plan); returns the updated task tokens."""
         cfg, n_task = self.cfg, task.shape[1]
         n_interp = cfg.trajectory_points
-        if self.sampling is not None:
-            n_agent = cfg.num_agent_queries
-            with section("sampling"):
-                agents = self.sampling(task[:, :n_agent], task_xy[:, :n_agent], sensor)
-            task = torch.cat([agents, task[:, n_agent:]], dim=1)
         if self.vcl is not None:
             task = self._view_correspondence(task, task_pos, task_xy, waypoint_xy, sensor)
         if self.ltf is not None and memory is not None:
@@ -155,8 +147,6 @@ class DecoderBlock(nn.Module):
         the task tokens' sequence the real queries would read the denoising queries, which sit
         at ground-truth boxes. Here they read the sensor tokens as a real query does, and no
         real query reads them."""
-        if self.sampling is not None:
-            queries = self.sampling(queries, xy, sensor)
         if self.vcl is not None:
             queries = self._view_correspondence(queries, pos, xy, waypoint_xy, sensor)
         return self._feed_forward(queries, pos)
@@ -341,11 +331,12 @@ class DriveMamba(nn.Module):
         outputs["depth"] = image["depth"]
         if self.training:
             outputs["depth_logits"] = image["depth_logits"]
+            # each token's camera ray: the losses place tokens at their ground-truth depth
+            outputs["sensor_origins"], outputs["sensor_rays"] = image["origins"], image["rays"]
             if cfg.agent_query_init == "proposals":
                 outputs["proposal_logits"] = proposals["logits"]
                 outputs["proposal_offsets"] = proposals["offsets"]
                 outputs["sensor_points"] = image["points"].detach()
-                outputs["sensor_origins"], outputs["sensor_rays"] = image["origins"], image["rays"]
 
         with section("memory"):
             scores = pred["agent_logits"].sigmoid().amax(dim=-1)
@@ -359,7 +350,7 @@ def example_frame(cfg: DriveMambaConfig, batch_size: int = 1, seed: int = 0) -> 
     """A valid frame: random images, the default six-camera rig, a plausible pose and CAN bus."""
     import numpy as np
 
-    from drivemamba.data.rig import camera_rig
+    from drivemamba.core.rig import camera_rig
 
     g = torch.Generator().manual_seed(seed)
     rig = {cam.name: cam for cam in camera_rig(cfg.image_width, cfg.image_height)}

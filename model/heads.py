@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from drivemamba.model.config import DriveMambaConfig
+from drivemamba.core.config import DriveMambaConfig
 
 # Output units of the regressions whose targets run to tens of metres: a head's raw outputs are
 # O(1), so per-step offsets are predicted in units of 5 m (a 0.5 s step at 10 m/s) and
@@ -84,17 +84,9 @@ class TaskHeads(nn.Module):
         regressed directly) and class logits [B, N, classes]."""
         cfg = self.cfg
         reg = self.det_reg(agents)
-        if cfg.agent_centre_step_m is None:
-            centre = from_unit(
-                (inverse_sigmoid(to_unit(agent_ref, cfg.detection_range)) + reg[..., :2]).sigmoid(), cfg.detection_range
-            )
-        else:
-            # In inverse-sigmoid space one unit of output moves a centre mid-range by a quarter of
-            # the range (25.6 m over +-51.2 m), so a 0.5 m correction needs an output of 0.02,
-            # of the order of one Adam step (our reasoning). Measured on the recipe's model with
-            # agent_image_sampling: denoising queries started 0.5, 1 and 2 m from an object end
-            # 0.56, 0.99 and 1.93 m from it. In metres the same output is well scaled.
-            centre = clamp_inside(agent_ref + reg[..., :2] * cfg.agent_centre_step_m, cfg.detection_range)
+        centre = from_unit(
+            (inverse_sigmoid(to_unit(agent_ref, cfg.detection_range)) + reg[..., :2]).sigmoid(), cfg.detection_range
+        )
         size = reg[..., 3:6].clamp(max=4.0).exp()
         yaw = torch.nn.functional.normalize(reg[..., 6:8], dim=-1, eps=1e-6)
         velocity = reg[..., 8:10] * VELOCITY_SCALE

@@ -19,8 +19,8 @@ import torchvision
 from torch import Tensor, nn
 from torchvision.models.vision_transformer import Encoder as VitEncoder
 
+from drivemamba.core.config import DriveMambaConfig
 from drivemamba.model.bimamba import BiMambaBlock
-from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.geometry import invert_intrinsics
 from drivemamba.model.profiling import section
 

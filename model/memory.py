@@ -17,8 +17,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from drivemamba.model.config import DriveMambaConfig
-from drivemamba.model.contract import state_spec
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.core.contract import state_spec
 from drivemamba.model.embeddings import sine_encoding
 from drivemamba.model.geometry import invert_rigid, transform_points
 
@@ -28,7 +28,10 @@ MOTION_ENCODING = 12  # sine-encoding dims per motion feature
 
 def empty_state(cfg: DriveMambaConfig, batch_size: int, device: torch.device | str = "cpu") -> dict[str, Tensor]:
     """Empty memory: every slot invalid, poses the identity."""
-    state = {s.name: torch.zeros(s.concrete_shape(batch_size), dtype=s.dtype, device=device) for s in state_spec(cfg)}
+    state = {
+        s.name: torch.zeros(s.concrete_shape(batch_size), dtype=getattr(torch, s.dtype), device=device)
+        for s in state_spec(cfg)
+    }
     state["memory_pose"][:] = torch.eye(4, device=device)
     return state
 

@@ -302,11 +302,11 @@ def selective_scan(
 
         return ssm_native.selective_scan_native(*args)
     if backend == "fused_op":  # one opaque operator, for export to a runtime with a fused kernel
-        from drivemamba.export import fused_scan  # registers torch.ops.drivemamba.selective_scan
+        from drivemamba.model import fused_ops
 
         if D is None or z is None or delta_bias is None:
             raise ValueError("the fused_op backend needs D, z and delta_bias")
-        return fused_scan.selective_scan_op(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+        return fused_ops.selective_scan_op(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
     if backend == "cuda":
         fn = _cuda_scan()
         if fn is None or not u.is_cuda:
@@ -348,11 +348,11 @@ def selective_scan_rows(
 
         return ssm_native.selective_scan_native_rows(*inputs, delta_softplus, reverse)
     if backend == "fused_op":
-        from drivemamba.export import fused_scan
+        from drivemamba.model import fused_ops
 
         if D is None or z is None or delta_bias is None:
             raise ValueError("the fused_op backend needs D, z and delta_bias")
-        return fused_scan.selective_scan_rows_op(*inputs, delta_softplus, reverse)
+        return fused_ops.selective_scan_rows_op(*inputs, delta_softplus, reverse)
 
     def prepare(t: Tensor | None) -> Tensor | None:  # mamba's layout, in scan order
         return None if t is None else (t.flip(1) if reverse else t).transpose(1, 2)

@@ -36,14 +36,11 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from drivemamba import __version__
-from drivemamba.server import errors
-from drivemamba.server.dataplane import DataPlane, Options
-from drivemamba.server.kserve import kserve_router
-from drivemamba.server.metrics import Metrics
-from drivemamba.server.schemas import (
+from drivemamba.core.schemas import (
     ErrorBody,
     FrameMeta,
     FrameResult,
@@ -53,6 +50,10 @@ from drivemamba.server.schemas import (
     StreamInfo,
     StreamList,
 )
+from drivemamba.engine import errors
+from drivemamba.engine.dataplane import DataPlane, Options
+from drivemamba.engine.metrics import Metrics
+from drivemamba.server.kserve import kserve_router
 from drivemamba.server.settings import ServerSettings
 
 log = logging.getLogger("drivemamba.server")
@@ -336,12 +337,8 @@ async def _read_frame(request: Request) -> tuple[dict[str, bytes], FrameMeta]:
     try:
         meta = FrameMeta.model_validate_json(meta_raw)
     except ValidationError as error:
-        raise errors.invalid(f"meta: {_describe(error.errors())}", code="invalid_meta") from None
+        raise errors.invalid(f"meta: {errors.describe(error.errors())}", code="invalid_meta") from None
     return parts, meta
-
-
-def _describe(problems: list[dict]) -> str:
-    return "; ".join(f"{'.'.join(str(p) for p in e.get('loc', ())) or 'body'}: {e.get('msg')}" for e in problems)
 
 
 def _add_error_handlers(app: FastAPI) -> None:
@@ -349,16 +346,31 @@ def _add_error_handlers(app: FastAPI) -> None:
         request_id = getattr(request.state, "request_id", None)
         return error_response(status, code, message, request_id, headers, request.url.path)
 
+    def client_gone(request: Request) -> JSONResponse:
+        """A client that hung up before its request was read: no server error, no traceback, status 499."""
+        log.info(
+            "the client closed the connection before its request was read",
+            extra={"request_id": getattr(request.state, "request_id", None)},
+        )
+        message = "the client closed the connection before its request was read"
+        return reply(request, errors.CLIENT_CLOSED_REQUEST, "client_closed_request", message)
+
+    @app.exception_handler(ClientDisconnect)
+    async def client_disconnect(request: Request, error: ClientDisconnect) -> JSONResponse:
+        return client_gone(request)
+
     @app.exception_handler(errors.ServerError)
     async def server_error(request: Request, error: errors.ServerError) -> JSONResponse:
         return reply(request, error.status, error.code, error.message, error.headers)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, error: RequestValidationError) -> JSONResponse:
-        return reply(request, 422, "invalid_request", _describe(list(error.errors())))
+        return reply(request, 422, "invalid_request", errors.describe(list(error.errors())))
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
+        if isinstance(error.__cause__, ClientDisconnect):  # FastAPI's "error parsing the body" of a JSON body
+            return client_gone(request)
         codes = {400: "bad_request", 404: "not_found", 405: "method_not_allowed", 413: "body_too_large"}
         code = codes.get(error.status_code, f"http_{error.status_code}")
         return reply(request, error.status_code, code, str(error.detail), error.headers)

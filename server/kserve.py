@@ -34,9 +34,9 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, Field, ValidationError
 
 from drivemamba import __version__
-from drivemamba.server import errors
-from drivemamba.server.dataplane import DataPlane, FrameRun
-from drivemamba.server.schemas import FrameMeta, RigRequest
+from drivemamba.core.schemas import FrameMeta, RigRequest
+from drivemamba.engine import errors
+from drivemamba.engine.dataplane import DataPlane, FrameRun
 
 MODEL_ALIAS = "drivemamba"
 MODEL_VERSION = "1"
@@ -69,7 +69,7 @@ def model_inputs(plane: DataPlane) -> list[dict]:
 
 
 def model_outputs(plane: DataPlane) -> list[dict]:
-    from drivemamba.model.contract import output_spec
+    from drivemamba.core.contract import output_spec
 
     return [
         {"name": s.name, "datatype": "FP32", "shape": list(s.concrete_shape(1))}
@@ -207,8 +207,7 @@ def _read_request(body: bytes, header_length: str | None) -> tuple[InferRequest,
             raise ValueError(f"{HEADER_LENGTH} is {size}, the body {len(body)} bytes")
         header = InferRequest.model_validate_json(body[:size])
     except ValidationError as error:
-        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'body'}: {e['msg']}" for e in error.errors())
-        raise errors.bad_request(f"not an inference request: {problems}") from None
+        raise errors.bad_request(f"not an inference request: {errors.describe(error.errors())}") from None
     except ValueError as error:
         raise errors.bad_request(f"not an inference request: {error}") from None
     binary, offset, tensors = body[size:], 0, {}
@@ -284,7 +283,7 @@ async def run_request(plane: DataPlane, tensors: dict[str, np.ndarray], paramete
             )
         meta.command_index()  # its range too, before a sequence start resets anything
     except ValidationError as error:
-        raise errors.invalid("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in error.errors())) from None
+        raise errors.invalid(errors.describe(error.errors())) from None
     except (ValueError, OverflowError) as error:  # a command that is no integer, or out of range
         raise errors.invalid(f"command: {error}") from None
 

@@ -23,8 +23,8 @@ import numpy as np
 from tritonclient.grpc import model_config_pb2, service_pb2, service_pb2_grpc
 
 from drivemamba import __version__
-from drivemamba.server import errors
-from drivemamba.server.dataplane import DataPlane
+from drivemamba.engine import errors
+from drivemamba.engine.dataplane import DataPlane
 from drivemamba.server.kserve import (
     DATATYPES,
     MODEL_VERSION,

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from drivemamba.clients import AsyncDriveMambaClient, DriveMambaClient, ServerError
+from drivemamba.engine.models import load_runtime
 from drivemamba.model.drivemamba import example_frame
-from drivemamba.server.models import load_runtime
 from drivemamba.server.settings import ServerSettings
 
 

@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 import torch
 
+from drivemamba.core.vocabulary import DETECTION_CLASSES
 from drivemamba.data import nuscenes_format as nf
-from drivemamba.data.dataset import DETECTION_CLASSES, DriveLogDataset, StreamBatchSampler, collate_frames
+from drivemamba.data.dataset import DriveLogDataset, StreamBatchSampler
 from drivemamba.data.generate import GenerateOptions, generate
+from drivemamba.train.trainer import collate_frames
 
 OPTIONS = GenerateOptions(seed=3, num_keyframes=4, scenarios=("highway", "roundabout", "exit"), val_every=3)
 
@@ -29,15 +31,15 @@ def dataset(folder):
 
 
 def test_items_follow_the_models_frame_contract(dataset):
-    from drivemamba.model.config import DriveMambaConfig
-    from drivemamba.model.contract import frame_spec
+    from drivemamba.core.config import DriveMambaConfig
+    from drivemamba.core.contract import frame_spec
 
     cfg = DriveMambaConfig(image_height=dataset.height, image_width=dataset.width)
     batch = collate_frames([dataset[0], dataset[1]])
     for spec in frame_spec(cfg):
         tensor = batch["frame"][spec.name]
         assert tuple(tensor.shape) == spec.concrete_shape(2), spec.name
-        assert tensor.dtype == spec.dtype, spec.name
+        assert str(tensor.dtype) == f"torch.{spec.dtype}", spec.name
     assert len(batch["targets"]) == 2 and batch["meta"][0]["sample_token"] == dataset.samples[0]
 
 
@@ -60,7 +62,7 @@ def test_targets_agree_with_the_devkit_and_the_next_frame(dataset):
     nusc = dataset.nusc
     item, following = dataset[4], dataset[5]
     targets = item["targets"]
-    boxes = targets["boxes"].numpy()
+    boxes = targets["boxes"]
     assert len(boxes) > 0
     # The devkit's own transform into LIDAR_TOP (our lidar: ego axes, 1.84 m up).
     sample = nusc.get("sample", item["meta"]["sample_token"])
@@ -74,12 +76,12 @@ def test_targets_agree_with_the_devkit_and_the_next_frame(dataset):
         for i in targets["labels"].tolist()
     )
     # The ego future's first waypoint is where the next frame's ego is.
-    relative = torch.linalg.inv(item["frame"]["ego_to_global"]) @ following["frame"]["ego_to_global"]
-    assert torch.allclose(targets["ego_future"][0], relative[:2, 3], atol=1e-3)
+    relative = np.linalg.inv(item["frame"]["ego_to_global"]) @ following["frame"]["ego_to_global"]
+    assert np.allclose(targets["ego_future"][0], relative[:2, 3], atol=1e-3)
     # Motion targets are relative to the box centre: a moving box's first step is its velocity x 0.5 s.
-    moving = (np.hypot(boxes[:, 8], boxes[:, 9]) > 3) & targets["motion_valid"][:, 0].numpy()
+    moving = (np.hypot(boxes[:, 8], boxes[:, 9]) > 3) & targets["motion_valid"][:, 0]
     assert moving.any()
-    steps = targets["motion"][moving, 0].numpy()
+    steps = targets["motion"][moving, 0]
     assert np.allclose(steps, boxes[moving, 8:10] * 0.5, atol=1.0)
     depth = targets["depth"]
     assert depth.shape == (6, dataset.height, dataset.width) and depth.max() > 10 and depth.min() == 0
@@ -97,23 +99,24 @@ def test_a_folder_without_the_extra_files_reads_like_real_nuscenes(folder, datas
         ours, derived = dataset[i], plain[i]
         valid = derived["targets"]["ego_future_valid"]
         assert valid.sum() == 3 - i % 4  # the future ends with the scene
-        assert torch.allclose(derived["targets"]["ego_future"][valid], ours["targets"]["ego_future"][valid], atol=1e-3)
+        assert np.allclose(derived["targets"]["ego_future"][valid], ours["targets"]["ego_future"][valid], atol=1e-3)
         speed_ours, speed_derived = float(ours["frame"]["can_bus"][0]), float(derived["frame"]["can_bus"][0])
         assert speed_derived == pytest.approx(speed_ours, rel=0.15, abs=1.0)
         assert len(derived["targets"]["map_points"]) == 0
         motion_valid = derived["targets"]["motion_valid"]
         both = motion_valid & ours["targets"]["motion_valid"]
-        assert torch.allclose(derived["targets"]["motion"][both], ours["targets"]["motion"][both], atol=1e-3)
-    assert torch.equal(plain[0]["frame"]["images"], dataset[0]["frame"]["images"])
+        assert np.allclose(derived["targets"]["motion"][both], ours["targets"]["motion"][both], atol=1e-3)
+    assert np.array_equal(plain[0]["frame"]["images"], dataset[0]["frame"]["images"])
 
 
 def test_images_are_resized_with_their_intrinsics(folder, dataset):
     small = DriveLogDataset(folder, width=176, height=64, nusc=dataset.nusc)
     big, little = dataset[0]["frame"], small[0]["frame"]
     assert little["images"].shape == (6, 3, 64, 176)
-    assert torch.allclose(little["intrinsics"][:, :2], big["intrinsics"][:, :2] / 2, atol=1e-4)
+    assert np.allclose(little["intrinsics"][:, :2], big["intrinsics"][:, :2] / 2, atol=1e-4)
     # Same picture, half the size: the mean colour of each camera barely changes.
-    assert torch.allclose(little["images"].float().mean((2, 3)), big["images"].float().mean((2, 3)), atol=3.0)
+    little_means, big_means = (x["images"].astype(np.float32).mean((2, 3)) for x in (little, big))
+    assert np.allclose(little_means, big_means, atol=3.0)
 
 
 def test_stream_batches_continue_each_stream(dataset):

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 from drivemamba.cli import main
+from drivemamba.core.rig import CAMERAS, camera_rig
+from drivemamba.core.vocabulary import CAN_BUS_FIELDS
 from drivemamba.data import nuscenes_format as nf
 from drivemamba.data.generate import GenerateOptions, generate
-from drivemamba.data.rig import CAMERA_NAMES, camera_rig
 
 OPTIONS = GenerateOptions(seed=7, num_keyframes=5, scenarios=("highway", "merge"), val_every=2)
 
@@ -69,7 +70,7 @@ def test_the_devkit_loads_the_folder(nusc, folder):
             sample = nusc.get("sample", sample["next"])
             count += 1
         assert count == scene["nbr_samples"] == 5
-        assert set(sample["data"]) == {*CAMERA_NAMES, "LIDAR_TOP"}
+        assert set(sample["data"]) == {*CAMERAS, "LIDAR_TOP"}
     rig = {c.name: c for c in camera_rig()}
     for sd in nusc.sample_data:
         if sd["channel"] in rig:
@@ -89,7 +90,7 @@ def test_boxes_through_the_devkit_land_on_their_depth(nusc, folder):
     depth_files = json.loads((folder / nf.VERSION / "depth.json").read_text())
     checked = 0
     for sd in nusc.sample_data:
-        if sd["channel"] not in CAMERA_NAMES:
+        if sd["channel"] not in CAMERAS:
             continue
         depth = cv2.imread(str(folder / depth_files["files"][sd["token"]]), cv2.IMREAD_UNCHANGED) / nf.DEPTH_SCALE
         _, boxes, intrinsic = nusc.get_sample_data(sd["token"])
@@ -128,10 +129,10 @@ def test_extra_files_cover_every_sample(nusc, folder):
     load = lambda name: json.loads((version / f"{name}.json").read_text())  # noqa: E731
     can_bus, command, ego_future = load("can_bus"), load("command"), load("ego_future")
     agent_future, map_vectors = load("agent_future"), load("map_vectors")
-    assert can_bus["fields"] == list(nf.CAN_BUS_FIELDS)
+    assert can_bus["fields"] == list(CAN_BUS_FIELDS)
     for sample in nusc.sample:
         token = sample["token"]
-        assert len(can_bus["samples"][token]) == len(nf.CAN_BUS_FIELDS)
+        assert len(can_bus["samples"][token]) == len(CAN_BUS_FIELDS)
         future = np.array(ego_future["samples"][token]["trajectory"])
         assert future.shape == (6, 2) and all(ego_future["samples"][token]["valid"])
         assert future[0, 0] > 0  # it moves forward

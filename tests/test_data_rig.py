@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from drivemamba.core.rig import CAMERAS, box_corners, camera_rig, transform_points, yaw_rotation
 from drivemamba.data.render import ego_to_world_matrix, render_keyframe, scene_lighting
-from drivemamba.data.rig import CAMERA_NAMES, box_corners, camera_rig, transform_points, yaw_rotation
 from drivemamba.data.world import Agent, EgoState, Keyframe, MapLine, SceneLog
 
 
@@ -31,7 +31,7 @@ def _agent(track_id: int, cls: str, ego_xy: tuple[float, float], size, yaw: floa
 
 def test_rig_has_the_nuscenes_cameras_looking_where_their_names_say():
     cameras = camera_rig(704, 256)
-    assert [c.name for c in cameras] == list(CAMERA_NAMES)
+    assert [c.name for c in cameras] == list(CAMERAS)
     expected_yaw = {
         "CAM_FRONT": 0,
         "CAM_FRONT_RIGHT": -55,

@@ -8,6 +8,8 @@ import pytest
 import torch
 from safetensors import safe_open
 
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.engine.models import DEFAULT_MODEL_NAME
 from drivemamba.model.checkpoint import (
     DEFAULT_CHECKPOINT,
     WEIGHTS,
@@ -15,9 +17,7 @@ from drivemamba.model.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba, example_frame
-from drivemamba.server.models import DEFAULT_MODEL_NAME
 
 
 def test_the_default_model_is_a_small_float16_nano_checkpoint():

@@ -14,7 +14,7 @@ from pathlib import Path
 from packaging.requirements import Requirement
 
 ROOT = Path(__file__).resolve().parents[1]
-DEV_ONLY_EXTRAS = {"dev", "test"}  # pytest, ruff, ...: the Makefile's development install, not the image's
+SERVE_EXTRAS = {"server"}  # what `make serve` installs, and the image
 PIP_OPTIONS_WITH_VALUES = {"-i", "--index-url", "--extra-index-url", "-f", "--find-links", "-c", "--constraint"}
 
 
@@ -46,20 +46,20 @@ def pip_installs(lines: list[str], variables: dict[str, str], pattern: str) -> l
     return installs
 
 
-def split_install(args: list[list[str]]) -> tuple[dict[str, Requirement], set[str] | None]:
-    """Requirements by name, and the extras the project itself is installed with (None: not installed)."""
-    requirements, extras = {}, None
+def split_install(args: list[list[str]]) -> tuple[dict[str, Requirement], list[set[str]]]:
+    """Requirements by name, and the extras of each install of the project itself, in order."""
+    requirements, extras = {}, []
     for arg in (a for install in args for a in install):
-        project = re.fullmatch(r"(?:\.|/\S+/drivemamba-\S*\.whl)(?:\[(.*)\])?", arg)
+        project = re.fullmatch(r"(?:\.|drivemamba|/\S+/drivemamba-\S*\.whl)(?:\[(.*)\])?", arg)
         if project:
-            extras = {e.strip() for e in (project[1] or "").split(",") if e.strip()}
+            extras.append({e.strip() for e in (project[1] or "").split(",") if e.strip()})
             continue
         requirement = Requirement(arg)
         requirements[requirement.name.lower()] = requirement
     return requirements, extras
 
 
-def makefile_install() -> tuple[dict[str, Requirement], set[str] | None]:
+def makefile_install() -> tuple[dict[str, Requirement], list[set[str]]]:
     text = (ROOT / "Makefile").read_text()
     variables = makefile_variables(text)
     recipe = [line for line in logical_lines(text) if "pip install" in line]
@@ -67,7 +67,7 @@ def makefile_install() -> tuple[dict[str, Requirement], set[str] | None]:
     return split_install(args)
 
 
-def dockerfile() -> tuple[list[str], dict[str, Requirement], set[str] | None]:
+def dockerfile() -> tuple[list[str], dict[str, Requirement], list[set[str]]]:
     lines = logical_lines((ROOT / "Dockerfile").read_text())
     args = dict(re.fullmatch(r"ARG (\w+)=(\S+)", line).groups() for line in lines if line.startswith("ARG "))
     runs = [line for line in lines if line.startswith("RUN ")]
@@ -82,14 +82,16 @@ def test_the_image_installs_what_the_makefile_installs():
     for name, requirement in make_requirements.items():  # torch, torchvision and anything added later
         assert name in docker_requirements, f"the Makefile installs {requirement}, the Dockerfile does not"
         assert docker_requirements[name].specifier == requirement.specifier, (name, docker_requirements[name])
-    assert make_extras is not None and docker_extras is not None, "both install the project itself"
-    assert docker_extras == make_extras - DEV_ONLY_EXTRAS
+    assert SERVE_EXTRAS in make_extras, "make serve installs the server extra"
+    assert docker_extras and docker_extras[-1] == SERVE_EXTRAS, "the image installs the server extra only"
 
 
 def test_the_image_pins_numpy_as_the_project_does():
     _, docker_requirements, _ = dockerfile()
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    declared = {Requirement(r).name.lower(): Requirement(r) for r in project["dependencies"]}
+    extras = project["optional-dependencies"]
+    served = project["dependencies"] + extras["server"] + extras["model"]  # what the image's install declares
+    declared = {Requirement(r).name.lower(): Requirement(r) for r in served}
     numpy = docker_requirements["numpy"]
     (pin,) = [s.version for s in numpy.specifier if s.operator == "=="]
     assert pin == importlib.metadata.version("numpy"), "the image's numpy is not the tested environment's"

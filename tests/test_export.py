@@ -7,9 +7,9 @@ import onnx
 import pytest
 import torch
 
+from drivemamba.core.config import DriveMambaConfig
 from drivemamba.export.onnx_export import export_onnx, graph_input_names, graph_output_names, read_metadata
 from drivemamba.export.runtime import OnnxRuntime, TorchRuntime
-from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba, example_frame
 
 # Agreement of onnxruntime and torch over 5 streamed frames: float32 kernels differ in summation
@@ -99,11 +99,6 @@ def test_onnxruntime_and_torch_agree_with_the_nano_models_plan_start_and_scan_ra
     overrides = dict(plan_init=nano.plan_init, scan_range=nano.scan_range)
     assert overrides != dict(plan_init="zero", scan_range=None)  # what the test variant exports already
     assert_runtimes_agree(*exported("test", tmp_path_factory, **overrides), frames=3)
-
-
-def test_onnxruntime_and_torch_agree_with_the_agent_queries_sampling_the_images(tmp_path_factory):
-    # grid_sample (opset 16's GridSample) and the projection of the references into the cameras
-    assert_runtimes_agree(*exported("test", tmp_path_factory, agent_image_sampling=True), frames=3)
 
 
 @pytest.mark.slow

@@ -9,12 +9,11 @@ import pytest
 import torch
 from safetensors.torch import load, save
 
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.core.contract import check, frame_spec, output_spec, state_spec
 from drivemamba.model import memory as memory_ops
 from drivemamba.model.agent_proposals import AgentProposals
-from drivemamba.model.config import DriveMambaConfig
-from drivemamba.model.contract import check, frame_spec, output_spec, state_spec
 from drivemamba.model.drivemamba import DriveMamba, example_frame
-from drivemamba.model.heads import TaskHeads
 
 
 @pytest.fixture(scope="module")
@@ -148,7 +147,6 @@ def test_push_is_first_in_first_out():
         dict(agent_query_init="proposals"),
         dict(plan_init="constant_velocity"),
         dict(scan_range=(-51.2, 51.2, -51.2, 51.2)),
-        dict(agent_centre_step_m=1.0),
     ],
     ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()),
 )
@@ -215,10 +213,6 @@ def test_config_round_trips_and_rejects_nonsense():
         DriveMambaConfig.variant("test", agent_query_init="proposals", num_agent_queries=241)  # 240 tokens
     with pytest.raises(ValueError, match="plan_init"):
         DriveMambaConfig.variant("test", plan_init="teleport")
-    with pytest.raises(ValueError, match="agent_centre_step_m"):
-        DriveMambaConfig.variant("test", agent_centre_step_m=0.0)
-    stepped = DriveMambaConfig.variant("test", agent_centre_step_m=1.0)
-    assert DriveMambaConfig.from_dict(stepped.to_dict()) == stepped
     wide = DriveMambaConfig.variant("test", scan_range=[-50, 50, -20, 20])
     assert wide.bev_scan_range == (-50.0, 50.0, -20.0, 20.0) and DriveMambaConfig.from_dict(wide.to_dict()) == wide
     assert DriveMambaConfig.variant("tiny").bev_scan_range == DriveMambaConfig.variant("tiny").map_range  # the paper's
@@ -274,25 +268,3 @@ def test_proposals_take_the_best_scored_tokens_points_plus_offsets():
                 if x_min < x < x_max and y_min < y < y_max:
                     assert torch.allclose(out["reference"][b, k], centre[b, j])
         assert torch.allclose(out["content"], head.content(tokens.gather(1, expected[..., None].expand(-1, -1, c))))
-
-
-def test_agent_centres_move_by_metres_with_a_centre_step_and_by_logits_without():
-    ref = torch.tensor([[[10.0, -5.0], [51.0, 0.0]]])
-    offset = torch.tensor([0.5, -0.25])
-    centres = {}
-    for step in (None, 2.0):
-        cfg = DriveMambaConfig.variant("test", agent_centre_step_m=step)
-        heads = TaskHeads(cfg)
-        with torch.no_grad():
-            heads.det_reg[-1].weight.zero_()
-            heads.det_reg[-1].bias[:2] = offset
-            boxes, _ = heads.detect(torch.randn(1, 2, cfg.embed_dim), ref)
-        centres[step] = boxes[0, :, :2]
-        # the rest of the box does not depend on how the centre is refined
-        size = torch.tensor([0.6, 1.4, 0.4]).exp().tolist()
-        torch.testing.assert_close(boxes[0, :, 2:8], torch.tensor([[-1.0, *size, 0.0, 1.0]] * 2))
-    # 2 m per unit: (1, -0.5) m from the first reference; the second stays inside the range
-    torch.testing.assert_close(centres[2.0][0], torch.tensor([11.0, -5.5]))
-    assert 51.0 < centres[2.0][1, 0] < 51.2 and math.isclose(float(centres[2.0][1, 1]), -0.5, abs_tol=1e-6)
-    # in inverse-sigmoid space the same output moves the first centre by metres, not a metre
-    assert (centres[None][0] - ref[0, 0]).norm() > 5.0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -12,7 +13,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SUBPACKAGES = ["model", "export", "server", "clients", "data", "train", "eval", "bench"]
+SUBPACKAGES = ["core", "model", "export", "engine", "server", "clients", "data", "train", "eval", "bench"]
 
 
 @pytest.fixture(scope="module")
@@ -84,3 +85,58 @@ def test_bench_scan_runs_a_small_table():
     for backend in ("reference", "chunked"):
         assert backend in out
     assert "x reference" in out
+
+
+CLIENT_MODULES = (
+    "drivemamba.clients",
+    "drivemamba.clients.client",
+    "drivemamba.clients.replay",
+    "drivemamba.clients.loadtest",
+)
+
+
+def test_the_client_imports_no_torch():
+    # in a fresh interpreter: this one has torch loaded already
+    script = (
+        "import sys, importlib; "
+        f"[importlib.import_module(m) for m in {CLIENT_MODULES!r}]; "
+        "import drivemamba.core.schemas, drivemamba.data.dataset, drivemamba.eval.evaluate; "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'torchvision')))"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_the_client_extra_installs_without_torch_and_replays_and_loadtests(
+    wheel, tmp_path, eval_drive_folder, running_server
+):
+    """pip install "drivemamba[client]" into a fresh virtual environment (its dependencies from
+    the package index, as a user gets them), then a replay and a load test against a real server."""
+    venv = tmp_path / "client-venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    python, cli = venv / "bin" / "python", venv / "bin" / "drivemamba"
+    subprocess.run([str(python), "-m", "pip", "install", "-q", f"{wheel}[client]"], check=True)
+    has = "import importlib.util as u; print([m for m in ('torch', 'fastapi', 'highway_env') if u.find_spec(m)])"
+    assert subprocess.run([str(python), "-c", has], capture_output=True, text=True, check=True).stdout.strip() == "[]"
+    help_text = subprocess.run([str(cli), "--help"], capture_output=True, text=True, check=True).stdout
+    offered = {line.split()[0] for line in help_text.splitlines() if line.startswith("    ") and line.split()}
+    assert {"replay", "loadtest"} <= offered and "serve" not in offered  # the server's libraries are not here
+
+    with running_server(tmp_path, {"--variant": "test"}) as (url, _):
+        replay = subprocess.run(
+            [str(cli), "replay", "--server", url, "--data", str(eval_drive_folder), "--out", str(tmp_path / "replay"),
+             "--streams", "2", "--no-progress"],
+            capture_output=True, text=True,
+        )  # fmt: skip
+        assert replay.returncode == 0, replay.stdout + replay.stderr
+        results = json.loads((tmp_path / "replay" / "results.json").read_text())
+        assert len(results["results"]) == 16  # every frame of the folder's 4 scenes answered
+        assert "metrics" in json.loads((tmp_path / "replay" / "metrics.json").read_text())
+        load = subprocess.run(
+            [str(cli), "loadtest", "--server", url, "--concurrency", "2", "--duration", "2", "--warmup", "0",
+             "--json", str(tmp_path / "load.json"), "--quiet"],
+            capture_output=True, text=True,
+        )  # fmt: skip
+        assert load.returncode == 0, load.stdout + load.stderr
+        levels = json.loads((tmp_path / "load.json").read_text())
+        assert levels["levels"] and all(lv["frames"] > 0 and lv["errors"] == {} for lv in levels["levels"])

@@ -15,9 +15,9 @@ import pytest
 from drivemamba.cli import main
 from drivemamba.data.dataset import DriveLogDataset
 from drivemamba.data.drives import drives
+from drivemamba.engine.models import load_runtime
 from drivemamba.eval.evaluate import MAX_BOXES_PER_SAMPLE, evaluate_results
 from drivemamba.eval.offline import predict
-from drivemamba.server.models import load_runtime
 from drivemamba.server.settings import ServerSettings
 
 FLAGS = {"--variant": "test", "--seed": "0", "--threads": "1", "--warmup-frames": "1"}

@@ -9,11 +9,11 @@ import time
 import torch
 from fastapi.testclient import TestClient
 
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.engine.dataplane import DataPlane
 from drivemamba.export.runtime import TorchRuntime
-from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba
 from drivemamba.server.app import create_app
-from drivemamba.server.dataplane import DataPlane
 from drivemamba.server.settings import ServerSettings
 
 

@@ -18,12 +18,12 @@ from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivemamba.data.rig import camera_rig
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.core.rig import camera_rig
+from drivemamba.engine.dataplane import DataPlane
 from drivemamba.export.runtime import TorchRuntime
-from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba
 from drivemamba.server.app import create_app
-from drivemamba.server.dataplane import DataPlane
 from drivemamba.server.settings import ServerSettings
 
 CFG = DriveMambaConfig.variant("test")

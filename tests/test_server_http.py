@@ -17,8 +17,8 @@ import httpx
 import numpy as np
 import pytest
 
-from drivemamba.data.rig import camera_rig
-from drivemamba.server.models import load_runtime
+from drivemamba.core.rig import camera_rig
+from drivemamba.engine.models import load_runtime
 from drivemamba.server.settings import ServerSettings
 
 TOKEN = "test-token"

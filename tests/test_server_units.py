@@ -11,17 +11,17 @@ import pytest
 import simplejpeg
 from pydantic import ValidationError
 
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.core.schemas import CameraCalibration, FrameMeta
+from drivemamba.engine import errors
+from drivemamba.engine.batching import Batcher
+from drivemamba.engine.decode import decode_cameras
+from drivemamba.engine.metrics import Metrics
+from drivemamba.engine.postprocess import result_body
+from drivemamba.engine.streams import StreamTable
 from drivemamba.export.runtime import Runtime, RuntimeInfo
-from drivemamba.model.config import DriveMambaConfig
-from drivemamba.server import errors
-from drivemamba.server.batching import Batcher
 from drivemamba.server.commands import add_arguments
-from drivemamba.server.decode import decode_cameras
-from drivemamba.server.metrics import Metrics
-from drivemamba.server.postprocess import result_body
-from drivemamba.server.schemas import CameraCalibration, FrameMeta
 from drivemamba.server.settings import ServerSettings
-from drivemamba.server.streams import StreamTable
 
 CFG = DriveMambaConfig.variant("test")
 

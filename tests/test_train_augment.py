@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from drivemamba.model.config import CAN_BUS_FIELDS, DriveMambaConfig
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.core.vocabulary import CAN_BUS_FIELDS
 from drivemamba.model.drivemamba import example_frame
 from drivemamba.train.losses import DriveMambaLoss, FrameTargets
 from drivemamba.train.trainer import GlobalAugmentation, augment, augment_batch, ego_transform

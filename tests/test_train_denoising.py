@@ -9,8 +9,8 @@ import csv
 import pytest
 import torch
 
+from drivemamba.core.config import DriveMambaConfig
 from drivemamba.data.generate import GenerateOptions, generate
-from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba, example_frame
 from drivemamba.train import commands
 from drivemamba.train.denoising import MAX_QUERIES, MIN_NOISE_M, POSITIVE_RADIUS, denoising_queries

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from drivemamba.eval.metrics import resample_polyline
-from drivemamba.model.config import DriveMambaConfig
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.core.geometry import resample_polyline
 from drivemamba.model.drivemamba import DriveMamba, example_frame
 from drivemamba.train.losses import (
     TERMS,
@@ -154,13 +154,6 @@ def test_point_orders_counts():
     assert torch.equal(orders[0, 1], open_line[0].flip(0))
     distinct_closed = {tuple(o.flatten().round(decimals=4).tolist()) for o in orders[1]}
     assert len(distinct_closed) == 8  # 4 starting corners x 2 directions
-
-
-def test_resample_polylines_matches_the_evaluation_resampling():
-    points = torch.tensor([[[0.0, 0.0], [3.0, 0.0], [3.0, 4.0], [10.0, 4.0]]])
-    ours = resample_polylines(points, 7)
-    theirs = resample_polyline(points[0].numpy(), 7)
-    np.testing.assert_allclose(ours[0].numpy(), theirs, atol=1e-5)
 
 
 def test_winner_takes_all_supervises_the_closest_mode_only():
@@ -393,3 +386,28 @@ def test_proposal_positives_come_from_the_true_depth_and_offsets_from_the_predic
     logits[0, 0, 3] = -12.0  # calling token 0 background is wrong
     _, terms = DriveMambaLoss(cfg)(out, [target])
     assert terms["proposal_cls"] > 1.0
+
+
+def test_the_object_weighted_depth_loss_weighs_only_the_tokens_on_an_object():
+    """Tokens whose ground-truth 3D point falls in a box weigh depth_object_weight: with the box
+    in view, a token that sees it but has the wrong depth costs more than one beside it would."""
+    from drivemamba.model.drivemamba import DriveMamba, example_frame
+
+    cfg = DriveMambaConfig.variant("test")
+    torch.manual_seed(0)
+    model = DriveMamba(cfg).train()
+    outputs, _ = model(example_frame(cfg, 1), model.initial_state(1))
+    depth = torch.full((cfg.num_cameras, cfg.image_height, cfg.image_width), 10.0)  # a wall 10 m from each camera
+    ahead = torch.tensor([[10.5, 0.0, 1.0, 3.0, 2.0, 2.0, 0.0, 1.0, 0.0, 0.0]])  # a box across the front wall
+    behind = ahead.clone()
+    behind[0, 0] = -60.0  # where no token's point lies
+    loss = {}
+    for name, boxes in (("ahead", ahead), ("behind", behind)):
+        targets = make_targets(0)
+        targets = FrameTargets(**{**targets.__dict__, "boxes": boxes, "labels": torch.tensor([0]), "depth": depth})
+        for weight in (1.0, 10.0):
+            fn = DriveMambaLoss(cfg, depth_object_weight=weight)
+            loss[name, weight] = float(fn._depth(outputs["depth_logits"], [targets], outputs).detach())
+    assert loss["behind", 1.0] == pytest.approx(loss["behind", 10.0])  # no token on an object: unweighted
+    assert loss["ahead", 1.0] == pytest.approx(loss["behind", 1.0])
+    assert loss["ahead", 10.0] != pytest.approx(loss["ahead", 1.0], rel=1e-4)

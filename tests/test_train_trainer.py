@@ -12,8 +12,8 @@ import math
 import pytest
 import torch
 
+from drivemamba.core.config import DriveMambaConfig
 from drivemamba.data.generate import GenerateOptions, generate
-from drivemamba.model.config import DriveMambaConfig
 from drivemamba.model.drivemamba import DriveMamba
 from drivemamba.train import commands
 from drivemamba.train.losses import TERMS
@@ -24,6 +24,7 @@ from drivemamba.train.trainer import (
     can_bus_statistics,
     learning_rate,
     load_model,
+    pack_run,
     parameter_groups,
     read_log,
     reset_streams,
@@ -120,6 +121,22 @@ def test_a_short_run_writes_its_folder_and_resuming_continues_the_same_curve(fol
     assert all(torch.allclose(trained[k].float(), again[k].float(), atol=1e-5) for k in trained)
 
 
+def test_a_packed_run_is_half_the_size_and_resumes_close_to_the_full_one(folder, tmp_path):
+    options = dict(data=str(folder), epochs=1, batch_size=2, progress=False)
+    full = tmp_path / "full"
+    train(CFG, TrainOptions(out=str(full), max_steps=1, **options))
+    packed = pack_run(full, tmp_path / "packed")
+    for name in ("model.safetensors", "trainer_state.pt"):
+        assert (packed / name).stat().st_size < 0.6 * (full / name).stat().st_size, name
+    state = torch.load(packed / "trainer_state.pt", weights_only=True)["optimizer"]["state"]
+    assert all(v["exp_avg"].dtype == torch.float16 and v["step"].dtype == torch.float32 for v in state.values())
+    for run in (full, packed):
+        Trainer(CFG, TrainOptions(out=str(run), **options), resume=True).run()
+    a, b = read_log(full / "log.csv"), read_log(packed / "log.csv")
+    assert [r["step"] for r in b] == [1, 2, 3]
+    assert b[-1]["loss"] == pytest.approx(a[-1]["loss"], rel=2e-2)  # float16 rounding of the packed state only
+
+
 def test_the_command_line_trains(folder, tmp_path, capsys):
     parser = argparse.ArgumentParser(prog="drivemamba")
     commands.register(parser.add_subparsers())
@@ -137,7 +154,7 @@ DDP_SCRIPT = """
 import sys
 import torch
 torch.set_num_threads(1)
-from drivemamba.model.config import DriveMambaConfig
+from drivemamba.core.config import DriveMambaConfig
 from drivemamba.train.trainer import TrainOptions, train
 data, out, steps, resume = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4] == "resume"
 options = TrainOptions(data=data, out=out, batch_size=1, max_steps=steps, progress=False)

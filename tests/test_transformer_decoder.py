@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from drivemamba.bench.decoder import build_block, decoder_inputs, decoding_parameters
-from drivemamba.model.config import DriveMambaConfig
+from drivemamba.core.config import DriveMambaConfig
 from drivemamba.model.transformer_decoder import TransformerDecoderBlock
 
 

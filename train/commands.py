@@ -50,6 +50,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=0,
         help="query denoising: groups of agent queries at noised ground-truth boxes (default 0: off)",
     )
+    parser.add_argument(
+        "--depth-object-weight",
+        type=float,
+        default=1.0,
+        help="the depth loss's weight on the tokens that see an object (default 1: every token alike)",
+    )
     parser.add_argument("--resume", action="store_true", help="continue the run folder's last checkpoint")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_cmd_train)
@@ -80,6 +86,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         augment=args.augment,
         denoise_groups=args.denoise_groups,
+        depth_object_weight=args.depth_object_weight,
     )
     run = train(resolve_config(args.config), options, resume=args.resume)
     print(f"run folder: {run}")

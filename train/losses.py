@@ -66,7 +66,8 @@ from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 from torchvision.ops import sigmoid_focal_loss
 
-from drivemamba.model.config import DriveMambaConfig
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.core.geometry import resample_polyline
 from drivemamba.model.heads import to_unit
 from drivemamba.train.denoising import DenoisingQueries
 
@@ -117,14 +118,15 @@ class FrameTargets:
 
     @classmethod
     def from_item(cls, targets: Mapping[str, Tensor] | FrameTargets) -> FrameTargets:
-        """From a dataset item's ``targets`` dict (or a FrameTargets, returned as it is)."""
+        """From a dataset item's ``targets`` dict of arrays or tensors (or a FrameTargets, returned
+        as it is)."""
         if isinstance(targets, FrameTargets):
             return targets
         names = {f.name for f in fields(cls)}
         missing = names - {"depth"} - set(targets)
         if missing:
             raise ValueError(f"targets are missing {sorted(missing)}")
-        return cls(**{k: v for k, v in targets.items() if k in names})
+        return cls(**{k: torch.as_tensor(v) for k, v in targets.items() if k in names})
 
     def to(self, device: torch.device | str) -> FrameTargets:
         values = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -183,20 +185,13 @@ def encode_boxes(boxes: Tensor) -> Tensor:
 
 
 def resample_polylines(points: Tensor, num_points: int) -> Tensor:
-    """Polylines [M, P0, 2] -> [M, num_points, 2], evenly spaced by arc length (the ends kept)."""
+    """Target polylines [M, P0, 2] -> [M, num_points, 2], evenly spaced by arc length (the ends
+    kept): ``core.geometry.resample_polyline`` on each (targets need no gradient)."""
     if points.shape[1] == num_points:
         return points
-    if points.shape[0] == 0:
-        return points.new_zeros(0, num_points, 2)
-    seg = (points[:, 1:] - points[:, :-1]).norm(dim=-1)
-    arc = torch.cat([seg.new_zeros(len(points), 1), seg.cumsum(dim=1)], dim=1)  # [M, P0]
-    s = torch.linspace(0, 1, num_points, dtype=points.dtype, device=points.device) * arc[:, -1:]
-    index = torch.searchsorted(arc.contiguous(), s.contiguous(), right=True).clamp(1, points.shape[1] - 1)
-    a0, a1 = arc.gather(1, index - 1), arc.gather(1, index)
-    t = ((s - a0) / (a1 - a0).clamp(min=1e-9)).clamp(0, 1).unsqueeze(-1)
-    p0 = points.gather(1, (index - 1).unsqueeze(-1).expand(-1, -1, 2))
-    p1 = points.gather(1, index.unsqueeze(-1).expand(-1, -1, 2))
-    return p0 + t * (p1 - p0)
+    resampled = [resample_polyline(p, num_points) for p in points.detach().cpu().double().numpy()]
+    out = np.stack(resampled) if resampled else np.zeros((0, num_points, 2))
+    return torch.as_tensor(out, dtype=points.dtype, device=points.device)
 
 
 def is_closed(points: Tensor, tolerance_m: float = 1e-2) -> Tensor:
@@ -360,9 +355,15 @@ class DriveMambaLoss:
     """The paper's loss: detection, map, depth, motion and planning terms, summed over the decoder
     blocks. See the module docstring for each term."""
 
-    def __init__(self, cfg: DriveMambaConfig, weights: LossWeights | None = None) -> None:
+    def __init__(
+        self, cfg: DriveMambaConfig, weights: LossWeights | None = None, depth_object_weight: float = 1.0
+    ) -> None:
         self.cfg = cfg
         self.weights = weights or LossWeights()
+        # The depth loss's weight on the tokens that see an object (1: every token alike). Only
+        # 0.3% of the tokens with a depth see an object, and an object's depth is what places
+        # its agent boxes; a 400-step pilot at 10 learned it twice as fast (docs/model_notes.md).
+        self.depth_object_weight = depth_object_weight
 
     def __call__(
         self,
@@ -397,7 +398,7 @@ class DriveMambaLoss:
                 dn_cls, dn_box = self._denoising(block, targets, denoising)
                 terms["dn_cls"], terms["dn_box"] = terms["dn_cls"] + dn_cls, terms["dn_box"] + dn_box
         if "depth_logits" in outputs:
-            terms["depth"] = self._depth(outputs["depth_logits"], targets)
+            terms["depth"] = self._depth(outputs["depth_logits"], targets, outputs)
         if "proposal_logits" in outputs:
             terms["proposal_cls"], terms["proposal_offset"] = self._proposals(outputs, targets)
 
@@ -579,8 +580,11 @@ class DriveMambaLoss:
         cls = sigmoid_focal_loss(logits, labels, alpha=FOCAL_ALPHA, gamma=FOCAL_GAMMA, reduction="sum")
         return cls / max(positives, 1), offset_l1 / max(positives, 1)
 
-    def _depth(self, depth_logits: Tensor, targets: list[FrameTargets]) -> Tensor:
-        """Cross-entropy of the depth bins over the tokens with a ground-truth depth."""
+    def _depth(
+        self, depth_logits: Tensor, targets: list[FrameTargets], outputs: Mapping[str, Tensor] | None = None
+    ) -> Tensor:
+        """Cross-entropy of the depth bins over the tokens with a ground-truth depth; the tokens
+        whose ground-truth 3D point lies in an object's box weigh ``depth_object_weight``."""
         cfg = self.cfg
         rows = [b for b, t in enumerate(targets) if t.depth is not None]
         if not rows:
@@ -591,4 +595,16 @@ class DriveMambaLoss:
         logits = depth_logits[rows].flatten(0, 1)  # [B' * Ncam, D, h, w]
         if not (bins >= 0).any():
             return depth_logits.sum() * 0.0
-        return F.cross_entropy(logits, bins.flatten(0, 1), ignore_index=-1)
+        if self.depth_object_weight == 1.0 or outputs is None or "sensor_rays" not in outputs:
+            return F.cross_entropy(logits, bins.flatten(0, 1), ignore_index=-1)
+        per_token = F.cross_entropy(logits, bins.flatten(0, 1), ignore_index=-1, reduction="none")  # [B'Ncam, h, w]
+        weight = torch.ones_like(per_token)
+        for i, b in enumerate(rows):
+            depth = token_depths(gt[i], (h, w)).reshape(-1, 1)  # [Ncam * h * w, 1], inf where none
+            seen = torch.isfinite(depth)
+            points = outputs["sensor_origins"][b] + outputs["sensor_rays"][b] * torch.where(seen, depth, 0.0)
+            where = torch.where(seen, points[:, :2], torch.full_like(points[:, :2], math.inf))
+            on_object = (proposal_targets(where.detach(), targets[b].boxes.float()) >= 0).view(-1, h, w)
+            weight[i * cfg.num_cameras : (i + 1) * cfg.num_cameras][on_object] = self.depth_object_weight
+        weight = weight * (bins.flatten(0, 1) >= 0)
+        return (per_token * weight).sum() / weight.sum().clamp(min=1.0)

@@ -33,7 +33,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -41,13 +41,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from drivemamba.model.config import CAN_BUS_FIELDS, VARIANTS, DriveMambaConfig
+from drivemamba.core.config import VARIANTS, DriveMambaConfig
+from drivemamba.core.vocabulary import CAN_BUS_FIELDS
+from drivemamba.model.checkpoint import CONFIG, WEIGHTS
 from drivemamba.model.drivemamba import DriveMamba
 from drivemamba.train.denoising import denoising_queries
 from drivemamba.train.losses import TERMS, DriveMambaLoss, FrameTargets
 
-CONFIG_FILE = "config.json"
-WEIGHTS_FILE = "model.safetensors"
 STATE_FILE = "trainer_state.pt"
 LOG_FILE = "log.csv"
 PLOT_FILE = "loss.png"
@@ -76,6 +76,7 @@ class TrainOptions:
     progress: bool = True
     augment: bool = False  # GlobalAugmentation's defaults on every frame
     denoise_groups: int = 0  # query denoising (drivemamba.train.denoising): groups of noised boxes, 0 = off
+    depth_object_weight: float = 1.0  # the depth loss's weight on tokens that see an object (1: none)
 
 
 # --- global augmentation (the paper's appendix) --------------------------------------------
@@ -216,6 +217,14 @@ def learning_rate(step: int, total_steps: int, peak: float, warmup_steps: int = 
     return peak * (min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
+def collate_frames(items: Sequence[dict]) -> dict:
+    """The training boundary: the drive-log reader's items (numpy) -> a batch of torch tensors.
+    Frames are stacked (one row per stream); targets and meta stay lists."""
+    frame = {key: torch.from_numpy(np.stack([item["frame"][key] for item in items])) for key in items[0]["frame"]}
+    targets = [{key: torch.from_numpy(value) for key, value in item["targets"].items()} for item in items]
+    return {"frame": frame, "targets": targets, "meta": [item["meta"] for item in items]}
+
+
 def reset_streams(state: dict[str, Tensor], initial: dict[str, Tensor], first: Tensor) -> dict[str, Tensor]:
     """The state with the rows where ``first`` [B] is True replaced by the initial (empty) state,
     every row detached from the previous frame's graph."""
@@ -278,7 +287,7 @@ class Trainer:
         has_checkpoint = (self.out / STATE_FILE).exists()
         if resume and has_checkpoint:
             # The run's own model and data order; the length, checkpoints and machinery may change.
-            saved = json.loads((self.out / CONFIG_FILE).read_text())
+            saved = json.loads((self.out / CONFIG).read_text())
             cfg = DriveMambaConfig.from_dict(saved["model"])
             keep = {"data", "out", "epochs", "max_steps", "save_every", "workers", "device", "progress"}
             options = options_from_dict(saved["train"] | {k: getattr(options, k) for k in keep})
@@ -297,7 +306,7 @@ class Trainer:
 
             # A frame without, say, map ground truth leaves the map heads out of the graph.
             self.net = DistributedDataParallel(self.model, find_unused_parameters=True)
-        self.loss_fn = DriveMambaLoss(cfg)
+        self.loss_fn = DriveMambaLoss(cfg, depth_object_weight=options.depth_object_weight)
         self.optimizer = torch.optim.AdamW(
             parameter_groups(self.model, options.weight_decay), lr=options.lr, weight_decay=options.weight_decay
         )
@@ -333,16 +342,13 @@ class Trainer:
     def save(self) -> None:
         """Write the weights, config, trainer state and loss curve of the current step (process 0;
         every process takes part in gathering the memory)."""
-        from safetensors.torch import save_file
+        from drivemamba.model.checkpoint import save_checkpoint
 
         memory = {k: _gather_rows(v, self.world).cpu() for k, v in self.state.items()}
         if self.rank != 0:
             return
-        self.out.mkdir(parents=True, exist_ok=True)
-        config = {"model": self.cfg.to_dict(), "train": asdict(self.options) | {"processes": self.world}}
-        _write_atomic(self.out / CONFIG_FILE, lambda p: p.write_text(json.dumps(config, indent=2)))
-        weights = {k: v.detach().contiguous().cpu() for k, v in self.model.state_dict().items()}
-        _write_atomic(self.out / WEIGHTS_FILE, lambda p: save_file(weights, str(p), metadata={"step": str(self.step)}))
+        train = asdict(self.options) | {"processes": self.world}
+        save_checkpoint(self.model, self.out, extra={"step": self.step}, train=train)
         trainer_state = {
             "step": self.step,
             "optimizer": self.optimizer.state_dict(),
@@ -355,7 +361,7 @@ class Trainer:
     def _load(self) -> None:
         from safetensors.torch import load_file
 
-        self.model.load_state_dict(load_file(str(self.out / WEIGHTS_FILE), device=str(self.device)))
+        self.model.load_state_dict(load_file(str(self.out / WEIGHTS), device=str(self.device)))
         trainer_state = torch.load(self.out / STATE_FILE, map_location=self.device, weights_only=True)
         self.step = int(trainer_state["step"])
         self.optimizer.load_state_dict(trainer_state["optimizer"])
@@ -376,8 +382,6 @@ class Trainer:
     def batches(self) -> Iterable[tuple[int, dict]]:
         """(epoch, this process's part of the batch) from the current step on."""
         from torch.utils.data import DataLoader
-
-        from drivemamba.data.dataset import collate_frames
 
         epoch, offset = divmod(self.step, self.steps_per_epoch)
         while self.step < self.stop_step:
@@ -521,6 +525,32 @@ def train(cfg: DriveMambaConfig, options: TrainOptions, resume: bool = False) ->
 
 
 # --- the log -------------------------------------------------------------------------------
+
+
+def pack_run(run: str | os.PathLike, out: str | os.PathLike) -> Path:
+    """A copy of run folder ``run`` in ``out`` small enough to commit between sittings: the weights
+    and the optimiser's moments in float16 (about a third of the size; ``--resume`` casts them
+    back to float32, as ``Optimizer.load_state_dict`` casts state to its parameters' dtype), the
+    config, log and loss curve as they are. ``drivemamba train --out OUT --resume`` continues it."""
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    run, out = Path(run), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in (CONFIG, LOG_FILE, PLOT_FILE):
+        if (run / name).exists():
+            shutil.copy2(run / name, out / name)
+    weights = load_file(str(run / WEIGHTS))
+    half = {k: v.half() if v.is_floating_point() else v for k, v in weights.items()}
+    _write_atomic(out / WEIGHTS, lambda p: save_file(half, str(p), metadata={"packed": "float16"}))
+    state = torch.load(run / STATE_FILE, map_location="cpu", weights_only=True)
+    for slots in state["optimizer"]["state"].values():
+        for key, value in slots.items():
+            if key != "step" and torch.is_tensor(value) and value.is_floating_point():
+                slots[key] = value.half()
+    _write_atomic(out / STATE_FILE, lambda p: torch.save(state, p))
+    return out
 
 
 def read_log(path: str | os.PathLike) -> list[dict[str, float]]:

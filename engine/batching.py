@@ -26,9 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivemamba.engine import errors
+from drivemamba.engine.metrics import Metrics
 from drivemamba.export.runtime import Runtime
-from drivemamba.server import errors
-from drivemamba.server.metrics import Metrics
 
 Arrays = dict[str, np.ndarray]
 log = logging.getLogger("drivemamba.server")

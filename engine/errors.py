@@ -7,6 +7,8 @@ that clients may branch on.
 
 from __future__ import annotations
 
+CLIENT_CLOSED_REQUEST = 499  # nginx's status for a client that hung up before its request was read: never a 5xx
+
 
 class ServerError(Exception):
     def __init__(self, status: int, code: str, message: str, headers: dict[str, str] | None = None) -> None:
@@ -44,3 +46,11 @@ def invalid(message: str, code: str = "invalid") -> ServerError:
 def unavailable(message: str, code: str = "unavailable", retry_after_s: float | None = None) -> ServerError:
     headers = {"Retry-After": str(max(1, round(retry_after_s)))} if retry_after_s is not None else None
     return ServerError(503, code, message, headers)
+
+
+def describe(problems: list[dict]) -> str:
+    """Pydantic's validation errors as one line: ``where: what; ...``."""
+    return "; ".join(
+        f"{'.'.join(str(p) for p in e.get('loc', ())) or 'body'}: {str(e.get('msg', '')).removeprefix('Value error, ')}"
+        for e in problems
+    )

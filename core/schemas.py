@@ -7,6 +7,10 @@ Requests: a stream's rig (``RigRequest``, ``PUT /v1/streams/{id}``) and a frame'
 
 Only shapes and plain value checks live here (finite numbers, matrix sizes, a proper rotation);
 what depends on the model (the camera set, the image size) is checked by the data plane.
+
+Request values are typed strictly: a number is a JSON number (an integer where a float is
+wanted is fine), never a boolean or a numeric string, which pydantic's lax mode would read as
+1.0 or 25.0 and run as a real frame; a command is one of ``COMMANDS`` or its index.
 """
 
 from __future__ import annotations
@@ -15,12 +19,49 @@ import math
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
-from drivemamba.model.config import COMMANDS
+from drivemamba.core.vocabulary import COMMANDS
 
 ROTATION_TOLERANCE = 1e-3  # |R^T R - I| and |det R - 1| at most; rigs are often stored to 4-6 digits
 MAX_MAGNITUDE = 1e7  # metres, pixels, CAN bus values: far beyond any real one, and safe in float32
+
+
+def _kind(value: object) -> str:
+    """How an error names a value of the wrong type, in JSON's words."""
+    if isinstance(value, (bool, np.bool_)):
+        return f"a boolean ({str(bool(value)).lower()})"
+    if isinstance(value, str):
+        return f"a string ({value!r})"
+    if value is None:
+        return "null"
+    if isinstance(value, (list, tuple)):
+        return "a list"
+    if isinstance(value, dict):
+        return "an object"
+    return type(value).__name__
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+def _number(value: object) -> object:
+    """Refuse what lax mode would turn into a number: ``true`` (1.0), ``"25"`` (25.0)."""
+    if not _is_number(value):
+        raise ValueError(f"must be a number, not {_kind(value)}")
+    return value
+
+
+def _command(value: object) -> object:
+    """One of ``COMMANDS`` or its index (an integer, not a boolean, a float or a numeric string)."""
+    if isinstance(value, str) and value in COMMANDS:
+        return value
+    if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)) and 0 <= value < len(COMMANDS):
+        return int(value)
+    names = ", ".join(f"{i} = {name!r}" for i, name in enumerate(COMMANDS))
+    given = repr(value) if _is_number(value) else _kind(value)
+    raise ValueError(f"must be a command: {names} (the index or the name), not {given}")
 
 
 def _finite(value: float) -> float:
@@ -35,8 +76,9 @@ def _bounded(value: float) -> float:
     return value
 
 
-Finite = Annotated[float, AfterValidator(_finite)]  # timestamps: float64 seconds, any epoch
-Bounded = Annotated[float, AfterValidator(_bounded)]  # what the model sees, in float32
+Finite = Annotated[float, BeforeValidator(_number), AfterValidator(_finite)]  # timestamps: float64 seconds, any epoch
+Bounded = Annotated[float, BeforeValidator(_number), AfterValidator(_bounded)]  # what the model sees, in float32
+Command = Annotated[int | Literal["right", "left", "straight"], BeforeValidator(_command)]
 
 
 def _matrix(rows: int, cols: int):
@@ -100,9 +142,7 @@ class FrameMeta(_Strict):
     can_bus: list[Bounded] | None = Field(
         None, description="speed, velocity_x, velocity_y, accel_x, accel_y, yaw_rate, steering (default zeros)"
     )
-    command: int | Literal["right", "left", "straight"] = Field(
-        2, description="0 = turn right, 1 = turn left, 2 = go straight (or the names)"
-    )
+    command: Command = Field(2, description="0 = turn right, 1 = turn left, 2 = go straight (or the names)")
 
     def command_index(self) -> int:
         if isinstance(self.command, str):

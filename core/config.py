@@ -11,23 +11,18 @@ import dataclasses
 import json
 from dataclasses import dataclass, field
 
-CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
-DETECTION_CLASSES = (
-    "car",
-    "truck",
-    "construction_vehicle",
-    "bus",
-    "trailer",
-    "barrier",
-    "motorcycle",
-    "bicycle",
-    "pedestrian",
-    "traffic_cone",
+from drivemamba.core.vocabulary import (
+    CAMERAS,
+    CAN_BUS_FIELDS,
+    COMMANDS,
+    DETECTION_CLASSES,
+    DETECTION_RANGE,
+    MAP_CLASSES,
+    MAP_POINTS,
+    MAP_RANGE,
+    MOTION_STEPS,
+    PLAN_STEPS,
 )
-MAP_CLASSES = ("divider", "ped_crossing", "boundary")
-COMMANDS = ("right", "left", "straight")  # VAD's order: 0 = turn right, 1 = turn left, 2 = straight
-# The CAN bus vector, in this order (ego frame, SI units).
-CAN_BUS_FIELDS = ("speed", "velocity_x", "velocity_y", "accel_x", "accel_y", "yaw_rate", "steering")
 
 # Spatial scan choices (the rows of the paper's scan table) and temporal ones.
 SPATIAL_SCANS = ("horizontal", "vertical", "horizontal_vertical", "ego_l2g", "trajectory_l2g", "hybrid")
@@ -38,8 +33,6 @@ AGENT_QUERY_INITS = ("learned", "proposals")
 # Where the first block's plan starts: "zero" (every waypoint at the ego's origin) or
 # "constant_velocity" (the CAN bus's velocity carried over each 0.5 s step; the blocks refine it).
 PLAN_INITS = ("zero", "constant_velocity")
-# Seconds between the plan's waypoints (and the motion forecast's steps): 2 Hz, as nuScenes.
-PLAN_STEP_S = 0.5
 BACKBONES = ("resnet18", "resnet34", "resnet50", "resnet101", "vim_b16", "vit_l16")
 
 
@@ -63,18 +56,11 @@ class DriveMambaConfig:
     num_agent_queries: int = 900
     agent_query_init: str = "learned"
     plan_init: str = "zero"
-    # each block adds to the agent queries the image features at their references (not in the
-    # paper; drivemamba.model.image_sampling)
-    agent_image_sampling: bool = False
-    # None: the agent heads refine a box centre in inverse-sigmoid space over the detection range
-    # (the paper's, StreamPETR's); a value: the centre moves from its reference by the head's
-    # output times this many metres (drivemamba.model.heads.TaskHeads.detect)
-    agent_centre_step_m: float | None = None
     num_map_instances: int = 125
-    map_points: int = 20  # point-level map queries per instance
-    num_waypoints: int = 6  # planning steps (and waypoint tokens), 0.5 s apart
+    map_points: int = MAP_POINTS  # point-level map queries per instance
+    num_waypoints: int = PLAN_STEPS  # planning steps (and waypoint tokens), 0.5 s apart
     motion_modes: int = 6
-    motion_steps: int = 12  # 0.5 s apart
+    motion_steps: int = MOTION_STEPS  # 0.5 s apart
     detection_classes: tuple[str, ...] = DETECTION_CLASSES
     map_classes: tuple[str, ...] = MAP_CLASSES
     num_commands: int = len(COMMANDS)
@@ -83,8 +69,8 @@ class DriveMambaConfig:
     memory_frames: int = 4
     memory_topk: int = 256
     # geometry (ego frame, metres)
-    detection_range: tuple[float, float, float, float] = (-51.2, 51.2, -51.2, 51.2)  # x_min, x_max, y_min, y_max
-    map_range: tuple[float, float, float, float] = (-30.0, 30.0, -15.0, 15.0)
+    detection_range: tuple[float, float, float, float] = DETECTION_RANGE  # x_min, x_max, y_min, y_max
+    map_range: tuple[float, float, float, float] = MAP_RANGE
     z_range: tuple[float, float] = (-5.0, 3.0)
     depth_range: tuple[float, float] = (1.0, 60.0)
     depth_bins: int = 64
@@ -122,15 +108,13 @@ class DriveMambaConfig:
             raise ValueError("image height and width must be multiples of 32")
         if self.agent_query_init not in AGENT_QUERY_INITS:
             raise ValueError(f"agent_query_init must be one of {AGENT_QUERY_INITS}, got {self.agent_query_init!r}")
-        if self.plan_init not in PLAN_INITS:
-            raise ValueError(f"plan_init must be one of {PLAN_INITS}, got {self.plan_init!r}")
         if self.agent_query_init == "proposals" and self.num_agent_queries > self.num_sensor_tokens:
             raise ValueError(
                 f"agent_query_init='proposals' chooses {self.num_agent_queries} agent queries from "
                 f"{self.num_sensor_tokens} sensor tokens: use fewer queries or more tokens"
             )
-        if self.agent_centre_step_m is not None and not self.agent_centre_step_m > 0:
-            raise ValueError(f"agent_centre_step_m must be positive or None, got {self.agent_centre_step_m}")
+        if self.plan_init not in PLAN_INITS:
+            raise ValueError(f"plan_init must be one of {PLAN_INITS}, got {self.plan_init!r}")
         if self.memory_topk > self.num_agent_queries:
             raise ValueError("memory_topk cannot exceed num_agent_queries")
 
@@ -195,8 +179,7 @@ VARIANTS: dict[str, dict] = {
     "base": dict(num_layers=6, embed_dim=512, backbone="vim_b16", image_height=384, image_width=1056),
     "large": dict(num_layers=12, embed_dim=768, backbone="vit_l16", image_height=512, image_width=1408),
     # nano: the embedded default; MobileNetV3-Small keeps the backbone ~13x cheaper than
-    # ResNet-18 on the CPU and the whole model a few MB. (agent_query_init="proposals" was
-    # tried for the default model and measured worse: drivemamba.model.agent_proposals.)
+    # ResNet-18 on the CPU and the whole model a few MB.
     "nano": dict(
         num_layers=2,
         embed_dim=128,

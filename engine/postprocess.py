@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivemamba.model.config import COMMANDS, PLAN_STEP_S, DriveMambaConfig
+from drivemamba.core.config import DriveMambaConfig
+from drivemamba.core.vocabulary import COMMANDS, PLAN_STEP_S
 
 Arrays = dict[str, np.ndarray]
 DIGITS = 5

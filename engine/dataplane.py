@@ -21,16 +21,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivemamba.core.frame import build_frame, stack_frames
+from drivemamba.core.schemas import FrameMeta, ModelInfo, RigRequest, StreamInfo, StreamList
+from drivemamba.core.vocabulary import CAN_BUS_FIELDS, COMMANDS
+from drivemamba.engine import errors, postprocess
+from drivemamba.engine.batching import Batcher
+from drivemamba.engine.decode import decode_cameras
+from drivemamba.engine.metrics import Metrics
+from drivemamba.engine.models import describe_source, load_runtime
+from drivemamba.engine.settings import EngineSettings
+from drivemamba.engine.streams import Stream, StreamTable
 from drivemamba.export.runtime import Runtime
-from drivemamba.model.config import CAN_BUS_FIELDS, COMMANDS
-from drivemamba.server import errors, postprocess
-from drivemamba.server.batching import Batcher
-from drivemamba.server.decode import decode_cameras
-from drivemamba.server.metrics import Metrics
-from drivemamba.server.models import describe_source, load_runtime
-from drivemamba.server.schemas import FrameMeta, ModelInfo, RigRequest, StreamInfo, StreamList
-from drivemamba.server.settings import ServerSettings
-from drivemamba.server.streams import Stream, StreamTable
 
 log = logging.getLogger("drivemamba.server")
 
@@ -71,7 +72,7 @@ def check_camera_set(cameras, given, requirement: str, unknown_label: str) -> No
 
 
 class DataPlane:
-    def __init__(self, settings: ServerSettings, runtime: Runtime | None = None) -> None:
+    def __init__(self, settings: EngineSettings, runtime: Runtime | None = None) -> None:
         """``runtime``: serve this one instead of the settings' model source (tests)."""
         self.settings = settings
         self.metrics = Metrics(settings.max_batch)
@@ -279,15 +280,10 @@ class DataPlane:
                 if table.get(stream_id) is not stream:  # deleted or replaced while this frame waited
                     raise errors.not_found(f"stream {stream_id!r} was deleted")
                 admission = table.admit(stream, meta.timestamp, pose)
-                frame = {
-                    "images": images[None],
-                    "intrinsics": stream.intrinsics[None],
-                    "cam_to_ego": stream.cam_to_ego[None],
-                    "ego_to_global": pose.astype(np.float32)[None],
-                    "time_delta": np.array([admission.time_delta], dtype=np.float32),
-                    "can_bus": can_bus[None],
-                    "command": np.array([command], dtype=np.int64),
-                }
+                one = build_frame(
+                    images, stream.intrinsics, stream.cam_to_ego, pose, admission.time_delta, can_bus, command
+                )
+                frame = stack_frames([one])
                 state = admission.state if admission.state is not None else runtime.initial_state(1)
                 step = await batcher.submit(stream_id, frame, state)
                 frame_index = table.commit(stream, admission, meta.timestamp, pose, step.state)

@@ -1,6 +1,7 @@
-"""The six-camera rig: nuScenes' camera names, poses, fields of view and intrinsics.
+"""The reference six-camera rig: nuScenes-like poses, fields of view and intrinsics.
 
-This module owns the cameras' geometry and nothing else: where each camera sits on the ego
+The synthetic world renders with it, and example frames and the load tester use it. This module
+owns the cameras' geometry and nothing else: where each camera sits on the ego
 (camera-to-ego extrinsics, 4x4), what it sees (intrinsics K, 3x3, in pixels of the image
 actually written), and the projections between ego-frame points and pixels that the renderer,
 the writer and the tests share.
@@ -24,14 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-CAMERA_NAMES: tuple[str, ...] = (
-    "CAM_FRONT",
-    "CAM_FRONT_RIGHT",
-    "CAM_FRONT_LEFT",
-    "CAM_BACK",
-    "CAM_BACK_LEFT",
-    "CAM_BACK_RIGHT",
-)
+from drivemamba.core.vocabulary import CAMERAS
 
 # name: (x, y, z in the rear-axle frame, yaw in degrees counter-clockwise, focal length at 1600 px)
 _NUSCENES_RIG: dict[str, tuple[float, float, float, float, float]] = {
@@ -97,7 +91,7 @@ def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def camera_rig(width: int = DEFAULT_WIDTH, height: int = DEFAULT_HEIGHT) -> list[Camera]:
-    """The six cameras in CAMERA_NAMES order, for images of ``width`` x ``height`` pixels.
+    """The six cameras in CAMERAS order, for images of ``width`` x ``height`` pixels.
 
     The 1600 x 900 nuScenes images are scaled by width / 1600 and the top rows are cropped
     so that ``height`` rows remain (the principal point moves up accordingly); a height
@@ -106,7 +100,7 @@ def camera_rig(width: int = DEFAULT_WIDTH, height: int = DEFAULT_HEIGHT) -> list
     scale = width / FULL_WIDTH
     crop_top = FULL_HEIGHT * scale - height
     cameras = []
-    for name in CAMERA_NAMES:
+    for name in CAMERAS:
         x, y, z, yaw_deg, focal = _NUSCENES_RIG[name]
         intrinsics = np.array(
             [

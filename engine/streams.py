@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivemamba.server import errors
+from drivemamba.engine import errors
 
 Arrays = dict[str, np.ndarray]
 

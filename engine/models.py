@@ -19,13 +19,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from drivemamba.engine.settings import EngineSettings
 from drivemamba.export.runtime import Runtime
-from drivemamba.server.settings import ServerSettings
 
 DEFAULT_MODEL_NAME = "drivemamba-nano"
 
 
-def describe_source(settings: ServerSettings) -> str:
+def describe_source(settings: EngineSettings) -> str:
     if settings.onnx:
         return f"onnx file {settings.onnx}"
     runtime = settings.runtime or "torch"
@@ -36,14 +36,14 @@ def describe_source(settings: ServerSettings) -> str:
     return f"the embedded default model {DEFAULT_MODEL_NAME} on {runtime}"
 
 
-def load_runtime(settings: ServerSettings) -> Runtime:
+def load_runtime(settings: EngineSettings) -> Runtime:
     """The runtime for the settings' model source (slow: loads weights; does not warm up)."""
     import torch
 
+    from drivemamba.core.config import DriveMambaConfig
     from drivemamba.export.onnx_export import cached_export
     from drivemamba.export.runtime import OnnxRuntime, TorchRuntime
     from drivemamba.model.checkpoint import default_checkpoint, load_checkpoint
-    from drivemamba.model.config import DriveMambaConfig
     from drivemamba.model.drivemamba import DriveMamba
 
     if settings.threads:

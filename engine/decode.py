@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 import simplejpeg
 
-from drivemamba.server import errors
+from drivemamba.engine import errors
 
 JPEG_MAGIC = b"\xff\xd8\xff"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
