@@ -19,7 +19,9 @@ This module owns everything that happens in the world before a camera looks at i
   hard, a stopped vehicle in the ego's lane, cones or a barrier closing the ego's lane, a
   cut-in from the next lane, a cut-out (the lead swerves away at the last moment from a
   stopped vehicle it hid), a pedestrian crossing on a zebra, and crossing traffic (the
-  intersection scenes).
+  intersection scenes). Each scripted event is a function of its own (``EVENT_SCRIPTS``) on one
+  small context (``_World``: road, ego, random generator, clock, track ids, class
+  probabilities); it logs its site, where its hazard is (``info['event_site']``).
 - The log: per keyframe (2 Hz) the ego state (pose, CAN bus) and every object's box, plus
   the scene's road geometry (lane surfaces) and map lines (divider, boundary) in world
   coordinates; in ``info``, the ego's pose at every simulation step and its first collision.
@@ -27,7 +29,9 @@ This module owns everything that happens in the world before a camera looks at i
   the keyframe and returns a planned trajectory (6 waypoints 0.5 s apart in the ego frame, the
   model's plan format); until the next keyframe the ego tracks it (``track_plan``: pure pursuit
   steering, a proportional speed controller). Everything else in the scene is seeded as in
-  the expert's run, and the scripted events react to wherever the driven ego is.
+  the expert's run, and the scripted events react to wherever the driven ego is; with an
+  ``EventCue`` (the closed loop's routes) the event begins where it began for the expert
+  instead of at its time.
 """
 
 from __future__ import annotations
@@ -42,6 +46,8 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from drivemamba.core.vocabulary import EGO_SIZE_WLH, PLAN_STEP_S
 
 if TYPE_CHECKING:
     import gymnasium
@@ -100,9 +106,6 @@ ROADSIDE_SCENARIOS = ("highway", "exit", "merge", "two_way", "u_turn")
 # Scenarios slow enough for people walking along the roadside.
 SIDEWALK_SCENARIOS = ("two_way", "u_turn", "intersection", "roundabout")
 
-# CAN bus vector order, as the model reads it (DESIGN.md section 4).
-# (drivemamba.model.config.CAN_BUS_FIELDS is the same tuple; a test keeps them equal.)
-CAN_BUS_FIELDS: tuple[str, ...] = ("speed", "velocity_x", "velocity_y", "accel_x", "accel_y", "yaw_rate", "steering")
 
 
 @dataclass(frozen=True)
@@ -135,7 +138,6 @@ OBJECT_CLASSES: dict[str, ObjectClass] = {
         ObjectClass("barrier", "movable_object.barrier", None, None, (2.5, 0.5, 1.0), 0.05),
     )
 }
-EGO_SIZE_WLH = (1.9, 4.8, 1.6)
 
 
 # --- highway-env <-> world frame ---------------------------------------------------------------
@@ -182,6 +184,11 @@ class Keyframe:
     time: float
     ego: EgoState
     agents: list[Agent]
+    # The scripted event as of this keyframe, for the closed loop's route ends (not logged data):
+    # its site once known (as ``info['event_site']``), and whether it may still happen or has
+    # and its site is not known yet.
+    event_site: dict | None = None
+    event_pending: bool = False
 
 
 @dataclass
@@ -346,7 +353,6 @@ def _set_size(obj, cls: str, rng: np.random.Generator) -> None:
 
 # --- tracking a plan (the closed loop's controller) ----------------------------------------------
 
-PLAN_STEP_S = 0.5  # the plan's waypoints are 0.5 s apart (the model's plan format)
 LOOKAHEAD_S = 0.7  # pure pursuit aims this many seconds (at the current speed) along the plan ...
 MIN_LOOKAHEAD_M = 4.0  # ... and at least this many metres
 SPEED_GAIN = 2.0  # acceleration (m/s^2) per m/s of speed error
@@ -446,12 +452,18 @@ def make_env(scenario: str, seed: int, rng: np.random.Generator) -> gymnasium.En
     return env
 
 
-def simulate_scene(spec: SceneSpec, max_attempts: int = 6) -> SceneLog:
-    """Simulate a scene; a scene whose expert ego crashes is simulated again under the next
-    attempt's seed (the attempt count is logged)."""
+def simulate_scene(
+    spec: SceneSpec,
+    max_attempts: int = 6,
+    future_keyframes: int = FUTURE_KEYFRAMES,
+    accept: Callable[[SceneLog], bool] | None = None,
+) -> SceneLog:
+    """Simulate a scene (its keyframes and ``future_keyframes`` more); a scene whose expert ego
+    crashes (or, with ``accept``, that it refuses) is simulated again under the next attempt's
+    seed (the attempt count is logged). After ``max_attempts``, the last attempt's log."""
     for attempt in range(max_attempts):
-        log = _simulate_once(spec, attempt)
-        if not log.info["ego_crashed"]:
+        log = _simulate_once(spec, attempt, future_keyframes=future_keyframes)
+        if (not log.info["ego_crashed"]) if accept is None else accept(log):
             log.attempts = attempt + 1
             return log
     log.attempts = max_attempts
@@ -463,222 +475,85 @@ def simulate_scene(spec: SceneSpec, max_attempts: int = 6) -> SceneLog:
 Driver = Callable[[Keyframe], "np.ndarray | None"]
 
 
-def drive_scene(spec: SceneSpec, attempt: int, driver: Driver) -> SceneLog:
+@dataclass(frozen=True)
+class EventCue:
+    """Where a driven run's scripted event happens, from the expert's run of the scene (the
+    closed loop's routes, as CARLA's scenarios trigger by location): it begins once ``due`` says
+    the ego has reached the place where the expert was when its event began (not at the event's
+    time, which a faster or slower driver meets elsewhere), and its hazard is put as far ahead as
+    for the expert (``speed``: the expert's speed then). Without a cue, events begin at their
+    drawn time, placed by the ego's own speed."""
+
+    due: Callable[[np.ndarray], bool]  # the ego's position (world X, Y) at each step -> whether it is there yet
+    speed: float
+
+
+def drive_scene(
+    spec: SceneSpec, attempt: int, driver: Driver, future_keyframes: int = FUTURE_KEYFRAMES, cue: EventCue | None = None
+) -> SceneLog:
     """Simulate the scene of ``spec`` (its ``attempt``-th draw, counted from 0: ``simulate_scene``
     logs ``attempts``) with ``driver`` in place of the expert. The run ends when the driver
     returns None, at the ego's first collision (a crashed highway-env vehicle brakes to a stop
-    and never drives again), or after the scene's keyframes and its FUTURE_KEYFRAMES."""
-    return _simulate_once(spec, attempt, driver)
+    and never drives again), or after the scene's keyframes and ``future_keyframes`` more (the
+    expert's run of the same scene must have used the same count: the roadside pedestrians
+    drawn depend on how long the scene lasts). With ``cue``, the scripted event happens where it
+    did for the expert (``EventCue``)."""
+    return _simulate_once(spec, attempt, driver, future_keyframes, cue)
 
 
-def _simulate_once(spec: SceneSpec, attempt: int, driver: Driver | None = None) -> SceneLog:
+def _simulate_once(
+    spec: SceneSpec,
+    attempt: int,
+    driver: Driver | None = None,
+    future_keyframes: int = FUTURE_KEYFRAMES,
+    cue: EventCue | None = None,
+) -> SceneLog:
     TrafficVehicle, StoppedVehicle, Pedestrian, ExpertEgo, PlannedEgo = _vehicle_classes()
     from highway_env.vehicle.objects import Obstacle
 
+    if spec.event is not None and spec.event not in EVENTS:
+        raise ValueError(f"unknown event {spec.event!r}; known: {', '.join(EVENTS)}")
     rng = np.random.default_rng([spec.seed, attempt, 7])
     env = make_env(spec.scenario, int(rng.integers(2**31)), rng)
     base = env.unwrapped
     road = base.road
-    clock = [0.0]
-    next_id = iter(range(1, 1_000_000))
-
     # Traffic: every vehicle becomes a TrafficVehicle with a class and a size.
     class_probs = (0.75, 0.15, 0.10) if spec.scenario in ("highway", "exit", "merge", "two_way") else (0.86, 0.1, 0.04)
-    new_vehicles = []
-    ego = None
-    for v in road.vehicles:
-        if v is base.vehicle:
-            ego = (ExpertEgo if driver is None else PlannedEgo).create_from(v)
-            ego.target_speed = float(rng.uniform(*_EGO_SPEED[spec.scenario]))
-            ego.LENGTH, ego.WIDTH, ego.dm_height = EGO_SIZE_WLH[1], EGO_SIZE_WLH[0], EGO_SIZE_WLH[2]
-            ego.diagonal = math.hypot(ego.LENGTH, ego.WIDTH)
-            ego.dm_class = "ego"
-            # two-way's left lane is the oncoming traffic's lane: the expert does not overtake there.
-            ego.enable_lane_change = spec.scenario != "two_way"
-            nv = ego
-        else:
-            nv = TrafficVehicle.create_from(v)
-            nv.randomize_behavior()
-            _set_size(nv, str(rng.choice(["car", "truck", "bus"], p=class_probs)), rng)
-        nv.clock = clock
-        nv.dm_id = next(next_id)
-        new_vehicles.append(nv)
-    road.vehicles = new_vehicles
-    base.vehicle = ego
-
-    def adopt_new_traffic() -> None:
-        """Turn vehicles that the environment spawned into sized TrafficVehicles."""
-        for k, v in enumerate(road.vehicles):
-            if not isinstance(v, TrafficVehicle):
-                nv = TrafficVehicle.create_from(v)
-                nv.randomize_behavior()
-                _set_size(nv, str(rng.choice(["car", "truck", "bus"], p=class_probs)), rng)
-                nv.clock, nv.dm_id = clock, next(next_id)
-                road.vehicles[k] = nv
-
-    def spawn_crossing_traffic(count: int, near: tuple[float, float]) -> None:
-        """intersection-v0 spawns traffic from its own step(), which we do not call: call its
-        spawner (a private method of the environment) the same way."""
-        for _ in range(count):
-            base._spawn_vehicle(longitudinal=float(rng.uniform(*near)), spawn_probability=0.7)
-        adopt_new_traffic()
-
+    world = _World(road, None, rng, [0.0], iter(range(1, 1_000_000)).__next__, class_probs,
+                   _Types(TrafficVehicle, StoppedVehicle, Pedestrian, Obstacle))  # fmt: skip
+    ego = world.ego = _adopt_initial_traffic(world, base, ExpertEgo if driver is None else PlannedEgo, spec.scenario)
     if spec.scenario == "intersection":
-        spawn_crossing_traffic(4, (40.0, 80.0))
+        _spawn_crossing_traffic(world, base, 4, (40.0, 80.0))
     _undo_overlaps(road, rng)
     for obj in road.objects:  # e.g. the block at the end of merge's on-ramp
         _set_size(obj, "barrier", rng)
         obj.LENGTH = max(obj.LENGTH, 1.0)  # a block, not a thin board: traffic must not clip through it
         obj.diagonal = math.hypot(obj.LENGTH, obj.WIDTH)
-        obj.dm_id = next(next_id)
+        obj.dm_id = world.new_id()
 
     roadside = 0
     if spec.scenario in ROADSIDE_SCENARIOS and rng.random() < 0.7:
-        roadside = _place_roadside(road, ego, rng, lambda: next(next_id), Obstacle)
-    walkers: list = []
+        roadside = _place_roadside(road, ego, rng, world.new_id, Obstacle)
     if spec.scenario in SIDEWALK_SCENARIOS:
         for _ in range(int(rng.integers(0, 4))):
-            duration = (spec.num_keyframes + FUTURE_KEYFRAMES) * KEYFRAME_DT
+            duration = (spec.num_keyframes + future_keyframes) * KEYFRAME_DT
             walker = _place_sidewalk_walker(road, ego, rng, Pedestrian, duration)
             if walker is not None:
-                walker.clock, walker.dm_id = clock, next(next_id)
-                walkers.append(walker)
+                walker.clock, walker.dm_id = world.clock, world.new_id()
+                world.walkers.append(walker)
 
     event = spec.event or str(rng.choice(SCENARIO_EVENTS[spec.scenario]))
-    total_keyframes = spec.num_keyframes + FUTURE_KEYFRAMES
+    script = EVENT_SCRIPTS.get(event)  # none for "none" and "crossing_traffic" (the intersection's own)
+    total_keyframes = spec.num_keyframes + future_keyframes
     # Events happen within the logged part, early enough that their effect is logged too.
     event_time = float(rng.uniform(1.0, max(1.5, (spec.num_keyframes - 4) * KEYFRAME_DT)))
-    state = {"triggered": False}
-    event_lines: list[MapLine] = []  # map elements that an event brings (a zebra crossing)
+    triggered = False
+    due_since = event_time if cue is None else None  # when the event became due (a cue: once the ego is there)
+    world.cue_speed = None if cue is None else cue.speed
+    if event == "crossing_traffic":  # the junction is the event: its site is where the ego's route leaves it
+        world.mark_site(_junction_exit(road, ego))
 
-    def trigger_event() -> None:
-        lane = ego.lane
-        s_ego = lane.local_coordinates(ego.position)[0]
-        if event == "lead_brake":
-            front, _ = road.neighbour_vehicles(ego, ego.lane_index)
-            delay = 0.0
-            if not (isinstance(front, TrafficVehicle) and 0 < ego.lane_distance_to(front) < 60):
-                # No lead close enough: one merges in ahead, settles for a moment, then brakes.
-                ahead = _lane_ahead(road, ego, ego.speed * 1.8 + 10.0)
-                if ahead is None:
-                    return
-                lane_ahead, s_ahead = ahead
-                _clear_lane_stretch(road, ego, lane_ahead, s_ahead - 15, s_ahead + 15)
-                front = TrafficVehicle(
-                    road,
-                    lane_ahead.position(s_ahead, 0.0),
-                    lane_ahead.heading_at(s_ahead),
-                    ego.speed,
-                    target_speed=ego.speed,
-                )
-                _set_size(front, str(rng.choice(["car", "truck", "bus"], p=class_probs)), rng)
-                front.clock, front.dm_id = clock, next(next_id)
-                road.vehicles.append(front)
-                delay = 1.5
-            start = clock[0] + delay
-            front.brake_window = (start, start + float(rng.uniform(1.5, 3.0)))
-            front.brake_decel = float(rng.uniform(5.0, 8.0))
-            state["triggered"] = True
-        elif event in ("stopped_vehicle", "obstacle"):
-            ahead = _lane_ahead(road, ego, ego.speed * float(rng.uniform(2.8, 4.0)) + 15.0)
-            if ahead is None:
-                return
-            lane, s_at = ahead
-            _clear_lane_stretch(road, ego, lane, s_at - 30, s_at + 15)
-            if event == "stopped_vehicle":
-                v = StoppedVehicle(road, lane.position(s_at, 0.0), lane.heading_at(s_at), 0.0)
-                _set_size(v, str(rng.choice(["car", "truck", "bus"], p=(0.7, 0.2, 0.1))), rng)
-                v.target_speed, v.clock, v.dm_id = 0.0, clock, next(next_id)
-                road.vehicles.append(v)
-            else:
-                width = lane.width_at(s_at)
-                if rng.random() < 0.5:  # a barrier across the lane
-                    items = [("barrier", s_at, 0.0)]
-                else:  # a taper of cones closing the lane
-                    n = int(rng.integers(4, 7))
-                    items = [("traffic_cone", s_at + 2.5 * k, (0.5 - k / (n - 1)) * 0.7 * width) for k in range(n)]
-                for cls, s, lat in items:
-                    obstacle = Obstacle(road, lane.position(s, lat), lane.heading_at(s))
-                    _set_size(obstacle, cls, rng)
-                    obstacle.dm_id = next(next_id)
-                    road.objects.append(obstacle)
-            state["triggered"] = True
-        elif event == "pedestrian_crossing":
-            # A zebra across the ego's lane and the one to its left, about 4 s ahead; a
-            # pedestrian steps off the right kerb as the ego approaches.
-            ahead = _lane_ahead(road, ego, max(ego.speed, 5.0) * float(rng.uniform(3.5, 4.5)) + 10.0)
-            if ahead is None:
-                return
-            lane, s_at = ahead
-            width = lane.width_at(s_at)
-            right, left = width / 2, -1.5 * width
-            corners = [lane.position(s_at + ds, lat) for ds, lat in ((-2, right), (2, right), (2, left), (-2, left))]
-            event_lines.append(MapLine("ped_crossing", "zebra", to_world_xy(np.array([*corners, corners[0]]))))
-            start = lane.position(s_at + float(rng.uniform(-1.0, 1.0)), right + 2.0)
-            walker = Pedestrian(road, start, lane.heading_at(s_at) - math.pi / 2, float(rng.uniform(1.2, 1.7)))
-            _set_size(walker, "pedestrian", rng)
-            walker.clock, walker.dm_id = clock, next(next_id)
-            # Traffic brakes for pedestrians in its lane (IDM sees every road user) but does not
-            # bump them aside; whether the ego touches one is checked below.
-            walker.collidable = False
-            walkers.append(walker)
-            road.vehicles.append(walker)
-            state["triggered"] = True
-        elif event == "cut_out":
-            # The lead vehicle swerves into the next lane at the last moment and reveals a
-            # stopped vehicle that it hid: the ego's own state says nothing until then.
-            side_lanes = road.network.side_lanes(ego.lane_index)
-            lead_gap = ego.speed * 1.7 + 12.0  # about where the ego's IDM settles behind it
-            stop_at = lead_gap + ego.speed * float(rng.uniform(2.5, 4.0)) + 15.0
-            lead_ahead, stop_ahead = _lane_ahead(road, ego, lead_gap), _lane_ahead(road, ego, stop_at)
-            if not side_lanes or lead_ahead is None or stop_ahead is None:
-                return
-            side = side_lanes[int(rng.integers(len(side_lanes)))]
-            side_lane = road.network.get_lane(side)
-            s_side = side_lane.local_coordinates(stop_ahead[0].position(stop_ahead[1], 0.0))[0]
-            if s_side + 20 > side_lane.length:
-                return
-            _clear_lane_stretch(road, ego, lane, s_ego + 3.0, s_ego + stop_at + 15.0)
-            _clear_lane_stretch(road, ego, side_lane, s_side - 25.0, s_side + 20.0)
-            stop_lane, s_stop = stop_ahead
-            stopped = StoppedVehicle(road, stop_lane.position(s_stop, 0.0), stop_lane.heading_at(s_stop), 0.0)
-            _set_size(stopped, str(rng.choice(["car", "truck"], p=(0.7, 0.3))), rng)
-            stopped.target_speed, stopped.clock, stopped.dm_id = 0.0, clock, next(next_id)
-            lead_lane, s_lead = lead_ahead
-            # It keeps the ego's speed: the ego follows it at its usual gap.
-            lead = TrafficVehicle(road, lead_lane.position(s_lead, 0.0), lead_lane.heading_at(s_lead), ego.speed,
-                                  target_speed=ego.speed, enable_lane_change=False)  # fmt: skip
-            _set_size(lead, str(rng.choice(["car", "truck", "bus"], p=(0.6, 0.25, 0.15))), rng)
-            lead.clock, lead.dm_id = clock, next(next_id)
-            lead.swerve_from, lead.swerve_lane = stopped, side
-            lead.swerve_time_s = float(rng.uniform(0.9, 1.4))
-            road.vehicles += [stopped, lead]
-            state["triggered"] = True
-        elif event == "cut_in":
-            side_lanes = road.network.side_lanes(ego.lane_index)
-            if not side_lanes:
-                return
-            side = side_lanes[int(rng.integers(len(side_lanes)))]
-            side_lane = road.network.get_lane(side)
-            s_cut = side_lane.local_coordinates(ego.position)[0] + float(rng.uniform(8.0, 16.0))
-            if s_cut + 20 > side_lane.length:
-                return
-            _clear_lane_stretch(road, ego, side_lane, s_cut - 12, s_cut + 12)
-            _clear_lane_stretch(road, ego, lane, s_ego + 4, s_ego + 25)
-            v = TrafficVehicle(
-                road,
-                side_lane.position(s_cut, 0.0),
-                side_lane.heading_at(s_cut),
-                ego.speed * float(rng.uniform(0.75, 0.95)),
-                target_lane_index=ego.lane_index,
-                target_speed=ego.speed * 0.9,
-                enable_lane_change=False,
-            )
-            _set_size(v, "car", rng)
-            v.clock, v.dm_id = clock, next(next_id)
-            road.vehicles.append(v)
-            state["triggered"] = True
-
+    clock = world.clock
     keyframes: list[Keyframe] = []
     previous_velocity = None
     previous_yaw = None
@@ -688,6 +563,10 @@ def _simulate_once(spec: SceneSpec, attempt: int, driver: Driver | None = None) 
         clock[0] = step * SIM_DT
         if step % STEPS_PER_KEYFRAME == 0:
             keyframes.append(_snapshot(road, ego, clock[0], previous_velocity, previous_yaw))
+            keyframes[-1].event_site = world.site_info()
+            keyframes[-1].event_pending = world.pending_site is not None or (
+                script is not None and not triggered and (due_since is None or clock[0] < due_since + EVENT_TRY_S)
+            )
             if driver is not None:
                 plan = driver(keyframes[-1])
                 if plan is None:
@@ -696,35 +575,38 @@ def _simulate_once(spec: SceneSpec, attempt: int, driver: Driver | None = None) 
             if step % (4 * STEPS_PER_KEYFRAME) == 0:
                 _drop_far_traffic(road, ego, radius=700.0)
             if spec.scenario == "intersection" and step % (2 * STEPS_PER_KEYFRAME) == 0:
-                spawn_crossing_traffic(1, (0.0, 30.0))
-        if event not in ("none", "crossing_traffic") and not state["triggered"] and clock[0] >= event_time:
-            if clock[0] < event_time + 3.0:  # try for a while if the layout did not allow it yet
-                trigger_event()
+                _spawn_crossing_traffic(world, base, 1, (0.0, 30.0))
+        if script is not None and not triggered:
+            if due_since is None and cue.due(to_world_xy(ego.position)):
+                due_since = clock[0]
+            if due_since is not None and due_since <= clock[0] < due_since + EVENT_TRY_S:
+                triggered = script(world)  # tried for a while if the layout did not allow it yet
         previous_velocity = np.array(ego.velocity, dtype=np.float64)
         previous_yaw = ego.heading
         road.act()
         road.step(SIM_DT)
-        touched = [walker for walker in walkers if _touching(ego, walker)]
+        touched = [walker for walker in world.walkers if _touching(ego, walker)]
         if touched:
             ego.crashed = True
         trace.append(_pose(ego))
+        world.settle_site(clock[0] + SIM_DT)
         if ego.crashed and collision is None:
             collision = _collision(road, ego, touched, clock[0] + SIM_DT)
             if driver is not None:
                 break
 
     if event == "crossing_traffic":
-        state["triggered"] = _saw_crossing_traffic(keyframes[: spec.num_keyframes])
+        triggered = _saw_crossing_traffic(keyframes[: spec.num_keyframes])
     env.close()
     lane_surfaces, map_lines = extract_road_geometry(road, keyframes)
-    map_lines += event_lines
+    map_lines += world.map_lines
     return SceneLog(
         name=spec.name,
         scenario=spec.scenario,
         seed=spec.seed,
         event=event,
-        event_triggered=bool(state["triggered"]),
-        event_time=event_time if event not in ("none", "crossing_traffic") else None,
+        event_triggered=bool(triggered),
+        event_time=event_time if script is not None else None,
         keyframes=keyframes,
         num_logged=spec.num_keyframes,
         lane_surfaces=lane_surfaces,
@@ -734,8 +616,314 @@ def _simulate_once(spec: SceneSpec, attempt: int, driver: Driver | None = None) 
             "roadside_objects": roadside,
             "ego_trace": np.array(trace),  # [steps + 1, 3]: X, Y, yaw every SIM_DT from time 0
             "ego_collision": collision,
+            # Where the event's hazard is once it has played out (world X, Y), when the event
+            # began and the ego's speed then; None without an event or if it did not play out.
+            "event_site": world.site_info(),
         },
     )
+
+
+@dataclass
+class _Types:
+    """The highway-env classes of one simulation (``_vehicle_classes`` builds them per scene)."""
+
+    traffic: type
+    stopped: type
+    pedestrian: type
+    obstacle: type
+
+
+@dataclass
+class _World:
+    """What the scene's set-up and its scripted events read and change: the road, the ego, the
+    scene's one random generator (every script draws from it in a fixed order: the generated
+    data depend on that order), the clock that every vehicle shares, the track ids, the traffic's
+    class probabilities, the pedestrians whose touch the ego's collision check looks for, and
+    the map elements that events bring (a zebra crossing)."""
+
+    road: Road
+    ego: object | None
+    rng: np.random.Generator
+    clock: list[float]  # [time]: one list that every vehicle holds
+    new_id: Callable[[], int]  # the next track id
+    class_probs: tuple[float, float, float]  # car, truck, bus among traffic
+    types: _Types
+    walkers: list = field(default_factory=list)
+    map_lines: list[MapLine] = field(default_factory=list)
+    # The event's site: where its hazard stands, or where a moving one is once the script has
+    # played (a vehicle's position at a later time: ``pending_site``); the closed loop's routes
+    # go on past it. Recording it draws nothing from ``rng``.
+    site: list[float] | None = None
+    site_time: float | None = None
+    site_speed: float | None = None  # the ego's speed when the event began
+    pending_site: tuple[object, float] | None = None
+    cue_speed: float | None = None  # a driven run's EventCue.speed
+
+    def placement_speed(self) -> float:
+        """The speed that sets how far ahead an event puts its hazard: the ego's, or in a driven
+        run with a cue the expert's when its event began (the hazard stands where it stood for
+        the expert)."""
+        return self.ego.speed if self.cue_speed is None else self.cue_speed
+
+    def mark_site(self, position, vehicle=None, at: float | None = None) -> None:
+        """The event began now; its site is ``position`` (highway-env coordinates), or, with
+        ``vehicle``, where that vehicle is at time ``at``."""
+        self.site_time = round(self.clock[0], 6)
+        self.site_speed = float(self.ego.speed)
+        if vehicle is None:
+            self.site = [float(v) for v in to_world_xy(position)]
+        else:
+            self.pending_site = (vehicle, at)
+
+    def site_info(self) -> dict | None:
+        """The site as the log gives it: position (world X, Y) and the time the event began."""
+        return None if self.site is None else {"position": self.site, "time": self.site_time, "speed": self.site_speed}
+
+    def settle_site(self, time: float) -> None:
+        """Record a pending site once the simulation has reached its time."""
+        if self.pending_site is not None and time >= self.pending_site[1] - 1e-9:
+            self.site = [float(v) for v in to_world_xy(self.pending_site[0].position)]
+            self.pending_site = None
+
+    def traffic_class(self) -> str:
+        return str(self.rng.choice(["car", "truck", "bus"], p=self.class_probs))
+
+    def add_traffic(self, vehicle, *, append: bool = True):
+        """A new scripted vehicle joins: it gets the clock and a track id (and a place on the road)."""
+        vehicle.clock, vehicle.dm_id = self.clock, self.new_id()
+        if append:
+            self.road.vehicles.append(vehicle)
+        return vehicle
+
+
+def _adopt_initial_traffic(world: _World, base, ego_class: type, scenario: str):
+    """Replace the environment's vehicles by sized TrafficVehicles, and its ego by ``ego_class``
+    (the expert, or the ego that tracks a driver's plans); returns the ego."""
+    road, rng = world.road, world.rng
+    new_vehicles = []
+    ego = None
+    for v in road.vehicles:
+        if v is base.vehicle:
+            ego = ego_class.create_from(v)
+            ego.target_speed = float(rng.uniform(*_EGO_SPEED[scenario]))
+            ego.LENGTH, ego.WIDTH, ego.dm_height = EGO_SIZE_WLH[1], EGO_SIZE_WLH[0], EGO_SIZE_WLH[2]
+            ego.diagonal = math.hypot(ego.LENGTH, ego.WIDTH)
+            ego.dm_class = "ego"
+            # two-way's left lane is the oncoming traffic's lane: the expert does not overtake there.
+            ego.enable_lane_change = scenario != "two_way"
+            nv = ego
+        else:
+            nv = world.types.traffic.create_from(v)
+            nv.randomize_behavior()
+            _set_size(nv, world.traffic_class(), rng)
+        world.add_traffic(nv, append=False)
+        new_vehicles.append(nv)
+    road.vehicles = new_vehicles
+    base.vehicle = ego
+    return ego
+
+
+def _spawn_crossing_traffic(world: _World, base, count: int, near: tuple[float, float]) -> None:
+    """intersection-v0 spawns traffic from its own step(), which we do not call: call its spawner
+    (a private method of the environment) the same way, and size what it spawned."""
+    for _ in range(count):
+        base._spawn_vehicle(longitudinal=float(world.rng.uniform(*near)), spawn_probability=0.7)
+    for k, v in enumerate(world.road.vehicles):
+        if not isinstance(v, world.types.traffic):
+            nv = world.types.traffic.create_from(v)
+            nv.randomize_behavior()
+            _set_size(nv, world.traffic_class(), world.rng)
+            world.road.vehicles[k] = world.add_traffic(nv, append=False)
+
+
+# --- scripted events: each returns whether it happened (False: the layout does not allow it yet) --
+
+
+def _lead_brake(world: _World) -> bool:
+    """The lead vehicle brakes hard (5-8 m/s^2 for 1.5-3 s). Without a lead within 60 m, one
+    merges in ahead at the ego's speed, settles for 1.5 s, then brakes."""
+    road, ego, rng = world.road, world.ego, world.rng
+    front, _ = road.neighbour_vehicles(ego, ego.lane_index)
+    delay = 0.0
+    if not (isinstance(front, world.types.traffic) and 0 < ego.lane_distance_to(front) < 60):
+        ahead = _lane_ahead(road, ego, world.placement_speed() * 1.8 + 10.0)
+        if ahead is None:
+            return False
+        lane, s = ahead
+        _clear_lane_stretch(road, ego, lane, s - 15, s + 15)
+        front = world.types.traffic(road, lane.position(s, 0.0), lane.heading_at(s), ego.speed, target_speed=ego.speed)
+        _set_size(front, world.traffic_class(), rng)
+        world.add_traffic(front)
+        delay = 1.5
+    start = world.clock[0] + delay
+    front.brake_window = (start, start + float(rng.uniform(1.5, 3.0)))
+    front.brake_decel = float(rng.uniform(5.0, 8.0))
+    world.mark_site(None, front, front.brake_window[1])  # where the lead is when it stops braking
+    return True
+
+
+def _blocked_spot_ahead(world: _World):
+    """A spot in the ego's lane 2.8-4 s ahead (plus 15 m), the lane cleared of traffic from 30 m
+    before it to 15 m after it: where something will stand in the way. (lane, s) or None."""
+    ego = world.ego
+    ahead = _lane_ahead(world.road, ego, world.placement_speed() * float(world.rng.uniform(2.8, 4.0)) + 15.0)
+    if ahead is not None:
+        lane, s = ahead
+        _clear_lane_stretch(world.road, ego, lane, s - 30, s + 15)
+    return ahead
+
+
+def _stopped_vehicle(world: _World) -> bool:
+    """A vehicle stands still in the ego's lane ahead (broken down)."""
+    ahead = _blocked_spot_ahead(world)
+    if ahead is None:
+        return False
+    lane, s = ahead
+    v = world.types.stopped(world.road, lane.position(s, 0.0), lane.heading_at(s), 0.0)
+    _set_size(v, str(world.rng.choice(["car", "truck", "bus"], p=(0.7, 0.2, 0.1))), world.rng)
+    v.target_speed = 0.0
+    world.add_traffic(v)
+    world.mark_site(v.position)
+    return True
+
+
+def _obstacle(world: _World) -> bool:
+    """A barrier across the ego's lane ahead, or a taper of cones closing it."""
+    ahead = _blocked_spot_ahead(world)
+    if ahead is None:
+        return False
+    lane, s_at = ahead
+    rng = world.rng
+    width = lane.width_at(s_at)
+    if rng.random() < 0.5:  # a barrier across the lane
+        items = [("barrier", s_at, 0.0)]
+    else:  # a taper of cones closing the lane
+        n = int(rng.integers(4, 7))
+        items = [("traffic_cone", s_at + 2.5 * k, (0.5 - k / (n - 1)) * 0.7 * width) for k in range(n)]
+    for cls, s, lat in items:
+        obstacle = world.types.obstacle(world.road, lane.position(s, lat), lane.heading_at(s))
+        _set_size(obstacle, cls, rng)
+        obstacle.dm_id = world.new_id()
+        world.road.objects.append(obstacle)
+    world.mark_site(obstacle.position)  # the last of them, the farthest
+    return True
+
+
+def _pedestrian_crossing(world: _World) -> bool:
+    """A zebra across the ego's lane and the one to its left, about 4 s ahead; a pedestrian steps
+    off the right kerb as the ego approaches."""
+    road, ego, rng = world.road, world.ego, world.rng
+    ahead = _lane_ahead(road, ego, max(world.placement_speed(), 5.0) * float(rng.uniform(3.5, 4.5)) + 10.0)
+    if ahead is None:
+        return False
+    lane, s_at = ahead
+    width = lane.width_at(s_at)
+    right, left = width / 2, -1.5 * width
+    corners = [lane.position(s_at + ds, lat) for ds, lat in ((-2, right), (2, right), (2, left), (-2, left))]
+    world.map_lines.append(MapLine("ped_crossing", "zebra", to_world_xy(np.array([*corners, corners[0]]))))
+    start = lane.position(s_at + float(rng.uniform(-1.0, 1.0)), right + 2.0)
+    walker = world.types.pedestrian(road, start, lane.heading_at(s_at) - math.pi / 2, float(rng.uniform(1.2, 1.7)))
+    _set_size(walker, "pedestrian", rng)
+    world.add_traffic(walker, append=False)
+    # Traffic brakes for pedestrians in its lane (IDM sees every road user) but does not bump
+    # them aside; whether the ego touches one is the world's own check.
+    walker.collidable = False
+    world.walkers.append(walker)
+    road.vehicles.append(walker)
+    world.mark_site(lane.position(s_at, 0.0))  # the zebra, on the ego's lane
+    return True
+
+
+def _cut_out(world: _World) -> bool:
+    """The lead vehicle swerves into the next lane at the last moment and reveals a stopped
+    vehicle that it hid: the ego's own state says nothing until then."""
+    road, ego, rng = world.road, world.ego, world.rng
+    side_lanes = road.network.side_lanes(ego.lane_index)
+    lead_gap = world.placement_speed() * 1.7 + 12.0  # about where the ego's IDM settles behind it
+    stop_at = lead_gap + world.placement_speed() * float(rng.uniform(2.5, 4.0)) + 15.0
+    lead_ahead, stop_ahead = _lane_ahead(road, ego, lead_gap), _lane_ahead(road, ego, stop_at)
+    if not side_lanes or lead_ahead is None or stop_ahead is None:
+        return False
+    side = side_lanes[int(rng.integers(len(side_lanes)))]
+    side_lane = road.network.get_lane(side)
+    s_side = side_lane.local_coordinates(stop_ahead[0].position(stop_ahead[1], 0.0))[0]
+    if s_side + 20 > side_lane.length:
+        return False
+    s_ego = ego.lane.local_coordinates(ego.position)[0]
+    _clear_lane_stretch(road, ego, ego.lane, s_ego + 3.0, s_ego + stop_at + 15.0)
+    _clear_lane_stretch(road, ego, side_lane, s_side - 25.0, s_side + 20.0)
+    stop_lane, s_stop = stop_ahead
+    stopped = world.types.stopped(road, stop_lane.position(s_stop, 0.0), stop_lane.heading_at(s_stop), 0.0)
+    _set_size(stopped, str(rng.choice(["car", "truck"], p=(0.7, 0.3))), rng)
+    stopped.target_speed = 0.0
+    world.add_traffic(stopped, append=False)
+    lead_lane, s_lead = lead_ahead
+    # It keeps the ego's speed: the ego follows it at its usual gap.
+    lead = world.types.traffic(road, lead_lane.position(s_lead, 0.0), lead_lane.heading_at(s_lead), ego.speed,
+                               target_speed=ego.speed, enable_lane_change=False)  # fmt: skip
+    _set_size(lead, str(rng.choice(["car", "truck", "bus"], p=(0.6, 0.25, 0.15))), rng)
+    world.add_traffic(lead, append=False)
+    lead.swerve_from, lead.swerve_lane = stopped, side
+    lead.swerve_time_s = float(rng.uniform(0.9, 1.4))
+    road.vehicles += [stopped, lead]
+    world.mark_site(stopped.position)
+    return True
+
+
+CUT_IN_SETTLE_S = 4.0  # a cut-in's site: where its vehicle is this long after it appeared (in the ego's lane by then)
+
+
+def _cut_in(world: _World) -> bool:
+    """A vehicle from the next lane cuts in 8-16 m ahead of the ego, slower than it."""
+    road, ego, rng = world.road, world.ego, world.rng
+    side_lanes = road.network.side_lanes(ego.lane_index)
+    if not side_lanes:
+        return False
+    side = side_lanes[int(rng.integers(len(side_lanes)))]
+    side_lane = road.network.get_lane(side)
+    s_cut = side_lane.local_coordinates(ego.position)[0] + float(rng.uniform(8.0, 16.0))
+    if s_cut + 20 > side_lane.length:
+        return False
+    s_ego = ego.lane.local_coordinates(ego.position)[0]
+    _clear_lane_stretch(road, ego, side_lane, s_cut - 12, s_cut + 12)
+    _clear_lane_stretch(road, ego, ego.lane, s_ego + 4, s_ego + 25)
+    v = world.types.traffic(
+        road,
+        side_lane.position(s_cut, 0.0),
+        side_lane.heading_at(s_cut),
+        ego.speed * float(rng.uniform(0.75, 0.95)),
+        target_lane_index=ego.lane_index,
+        target_speed=ego.speed * 0.9,
+        enable_lane_change=False,
+    )
+    _set_size(v, "car", rng)
+    world.add_traffic(v)
+    world.mark_site(None, v, world.clock[0] + CUT_IN_SETTLE_S)
+    return True
+
+
+def _junction_exit(road, ego) -> np.ndarray:
+    """Where the ego's route leaves the intersection (the end of its lane through the junction,
+    whose nodes are intersection-v0's ``ir*``), in highway-env coordinates."""
+    for from_node, to_node, index in ego.route or []:
+        if from_node.startswith("ir"):
+            lane = road.network.get_lane((from_node, to_node, index or 0))
+            return lane.position(lane.length, 0.0)
+    raise ValueError("the ego's route does not cross a junction")
+
+
+EVENT_TRY_S = 3.0  # an event whose layout does not allow it at its time is tried for this long
+
+# The scripted events by name; "none" has no script and "crossing_traffic" is the intersection's
+# own traffic (it happened if the ego saw a vehicle cross its way).
+EVENT_SCRIPTS: dict[str, Callable[[_World], bool]] = {
+    "lead_brake": _lead_brake,
+    "stopped_vehicle": _stopped_vehicle,
+    "obstacle": _obstacle,
+    "pedestrian_crossing": _pedestrian_crossing,
+    "cut_out": _cut_out,
+    "cut_in": _cut_in,
+}
 
 
 def _pose(vehicle) -> tuple[float, float, float]:

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from drivemamba.core.vocabulary import CAN_BUS_FIELDS, MOTION_STEPS, PLAN_STEP_S, PLAN_STEPS
 from drivemamba.eval.metrics import (
     MotionSample,
     Obstacles,
@@ -38,11 +39,9 @@ from drivemamba.eval.metrics import (
 if TYPE_CHECKING:
     from drivemamba.data.dataset import DriveLogDataset
 
-PLAN_STEPS = 6
 PAST_STEPS = 4  # 2 s of history at 0.5 s
-STEP_S = 0.5
 EVENT_WINDOW_S = (-0.5, 4.0)  # the keyframes from just before a scripted event to 4 s after it
-SPEED, VX, VY, AX, AY, YAW_RATE, STEERING = range(7)
+VX, VY = CAN_BUS_FIELDS.index("velocity_x"), CAN_BUS_FIELDS.index("velocity_y")
 
 
 @dataclass
@@ -60,9 +59,9 @@ class PlanningSample:
 
 
 def _obstacles(targets: dict) -> Obstacles:
-    boxes = targets["boxes"].numpy()
-    motion = targets["motion"].numpy()[:, :PLAN_STEPS]
-    valid = targets["motion_valid"].numpy()[:, :PLAN_STEPS]
+    boxes = targets["boxes"]
+    motion = targets["motion"][:, :PLAN_STEPS]
+    valid = targets["motion_valid"][:, :PLAN_STEPS]
     centers = boxes[:, None, :2] + motion
     yaws = np.zeros(valid.shape)
     for m in range(len(boxes)):
@@ -75,7 +74,7 @@ def _obstacles(targets: dict) -> Obstacles:
 def load_samples(dataset: DriveLogDataset, indices: Sequence[int] | None = None) -> list[PlanningSample]:
     """One PlanningSample per keyframe of a DriveLogDataset (its images are not used), or per
     item of ``indices`` (whole scenes, in order: the event window counts from a scene's first)."""
-    from drivemamba.data.dataset import DETECTION_CLASSES
+    from drivemamba.core.vocabulary import DETECTION_CLASSES
 
     events_path = dataset.dataroot / dataset.version / "events.json"
     events = json.loads(events_path.read_text()) if events_path.exists() else {}
@@ -92,25 +91,25 @@ def load_samples(dataset: DriveLogDataset, indices: Sequence[int] | None = None)
             <= meta["timestamp"] - scene_start[meta["scene_name"]] - event["event_time_s"]
             <= EVENT_WINDOW_S[1]
         )
-        world_from_ego = frame["ego_to_global"].numpy().astype(np.float64)
+        world_from_ego = frame["ego_to_global"].astype(np.float64)
         past = np.zeros((PAST_STEPS, 2))
         token = item["meta"]["sample_token"]
         for k in range(PAST_STEPS):
             earlier = dataset._neighbour(token, -(PAST_STEPS - k))
             if earlier is not None:
                 past[k] = (np.linalg.inv(world_from_ego) @ dataset.ego_to_global(earlier)[:, 3])[:2]
-        boxes = targets["boxes"].numpy()
+        boxes = targets["boxes"]
         labels = [DETECTION_CLASSES[i] for i in targets["labels"].tolist()]
-        futures = boxes[:, None, :2] + targets["motion"].numpy()
-        t = np.arange(1, 13)[None, :, None] * STEP_S
+        futures = boxes[:, None, :2] + targets["motion"]
+        t = np.arange(1, MOTION_STEPS + 1)[None, :, None] * PLAN_STEP_S
         constant_velocity = boxes[:, None, :2] + boxes[:, None, 8:10] * t
         samples.append(
             PlanningSample(
-                status=frame["can_bus"].numpy().astype(np.float64),
+                status=frame["can_bus"].astype(np.float64),
                 command=int(frame["command"]),
                 past=past,
-                future=targets["ego_future"].numpy().astype(np.float64),
-                future_valid=targets["ego_future_valid"].numpy(),
+                future=targets["ego_future"].astype(np.float64),
+                future_valid=targets["ego_future_valid"],
                 obstacles=_obstacles(targets),
                 motion=MotionSample(
                     pred_centers=boxes[:, :2],
@@ -119,7 +118,7 @@ def load_samples(dataset: DriveLogDataset, indices: Sequence[int] | None = None)
                     gt_centers=boxes[:, :2],
                     gt_labels=labels,
                     gt_futures=futures,
-                    gt_valid=targets["motion_valid"].numpy(),
+                    gt_valid=targets["motion_valid"],
                 ),
                 in_event=in_event,
             )
@@ -129,7 +128,7 @@ def load_samples(dataset: DriveLogDataset, indices: Sequence[int] | None = None)
 
 def constant_velocity_plan(samples: Sequence[PlanningSample]) -> np.ndarray:
     """[N, 6, 2]: the current ego-frame velocity held for 3 s."""
-    t = np.arange(1, PLAN_STEPS + 1)[:, None] * STEP_S
+    t = np.arange(1, PLAN_STEPS + 1)[:, None] * PLAN_STEP_S
     return np.stack([s.status[[VX, VY]][None] * t for s in samples])
 
 
@@ -207,16 +206,29 @@ def score_plans(plans: dict[str, np.ndarray], samples: Sequence[PlanningSample])
 
 
 def baseline_table(
-    root: str, version: str | None = None, epochs: int = 300, seed: int = 0, split: str = "synth_val"
+    root: str,
+    version: str | None = None,
+    epochs: int = 300,
+    seed: int = 0,
+    split: str = "synth_val",
+    train_root: str | None = None,
 ) -> dict[str, dict]:
-    """Train on synth_train, score on ``split`` (synth_val): the expert (the ground truth
-    itself), constant velocity and AD-MLP; plus the constant-velocity motion baseline."""
+    """Train on synth_train of ``train_root`` (default: ``root`` itself), score on ``root``'s
+    ``split`` (synth_val): the expert (the ground truth itself), constant velocity and AD-MLP;
+    plus the constant-velocity motion baseline. ValueError if there is nothing to train on."""
+    from pathlib import Path
+
     from drivemamba.data.dataset import DriveLogDataset
     from drivemamba.data.nuscenes_format import VERSION
 
-    train_set = DriveLogDataset(root, version=version or VERSION, split="synth_train")
-    val_set = DriveLogDataset(root, version=version or VERSION, split=split, nusc=train_set.nusc)
+    train_root = train_root or root
+    train_set = DriveLogDataset(train_root, version=version or VERSION, split="synth_train")
+    # One folder: its tables are loaded once. Another: the evaluated folder's own tables.
+    shared = train_set.nusc if Path(train_root).resolve() == Path(root).resolve() else None
+    val_set = DriveLogDataset(root, version=version or VERSION, split=split, nusc=shared)
     train, val = load_samples(train_set), load_samples(val_set)
+    if not train:
+        raise ValueError(f"{train_root} has no synth_train samples to train AD-MLP on")
     gt = np.stack([s.future for s in val])
     predict = train_ad_mlp(train, epochs=epochs, seed=seed)
     plans = {"expert (GT)": gt, "constant velocity": constant_velocity_plan(val), "AD-MLP": predict(val)}
@@ -226,6 +238,7 @@ def baseline_table(
         "planning": table,
         "planning_events": events,
         "motion_constant_velocity": motion,
+        "train_data": str(train_root),
         "train_samples": len(train),
         "val_samples": len(val),
         "event_samples": sum(s.in_event for s in val),

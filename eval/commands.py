@@ -23,7 +23,14 @@ def _evaluate(args: argparse.Namespace) -> int:
         print("drivemamba eval: --data DIR is needed (or name a job: drivemamba eval baselines ...)", file=sys.stderr)
         return 2
     from drivemamba.eval.evaluate import write_json
-    from drivemamba.eval.offline import evaluate_model, format_report
+    from drivemamba.eval.offline import BaselineDataError, baseline_train_folder, evaluate_model, format_report
+
+    try:  # before the model loads: a folder the baselines cannot train on fails at once
+        if not args.no_baselines:
+            baseline_train_folder(args.data, args.version, args.baseline_train_data)
+    except BaselineDataError as error:
+        print(f"drivemamba eval: {error}", file=sys.stderr)
+        return 2
 
     try:
         runtime = load_model(args)
@@ -39,6 +46,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         baseline_epochs=args.baseline_epochs,
         seed=args.seed,
         progress=not args.no_progress,
+        baseline_train_data=args.baseline_train_data,
     )
     print(format_report(report))
     if args.out:
@@ -86,6 +94,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--threads", type=int, default=None, help="intra-op threads of the runtime")
     parser.add_argument("--baseline-epochs", type=int, default=300, help="AD-MLP training epochs")
+    parser.add_argument(
+        "--baseline-train-data",
+        default=None,
+        help="a generated folder whose synth_train trains AD-MLP (default: --data's own), e.g. the model's training "
+        "data when --data holds only held-out scenes",
+    )
     parser.add_argument("--no-baselines", action="store_true", help="the model's row only")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_evaluate)

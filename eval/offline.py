@@ -24,12 +24,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from drivemamba.core.schemas import FrameResult
 from drivemamba.data.drives import Drive
-from drivemamba.export.runtime import Runtime
-from drivemamba.server.schemas import FrameResult
 
 if TYPE_CHECKING:
-    from drivemamba.server.schemas import RigRequest
+    from drivemamba.core.schemas import RigRequest
+    from drivemamba.export.runtime import Runtime
 
 ANSWER_TOP_K = 500  # nuscenes-devkit's max_boxes_per_sample
 TIMING_STAGES = ("decode", "queue", "inference", "postprocess", "total")
@@ -66,7 +66,7 @@ def latency_summary(samples_ms: Sequence[float]) -> dict[str, float]:
 
 def rig_request(drive: Drive) -> RigRequest:
     """A drive's rig as the server's registration body."""
-    from drivemamba.server.schemas import RigRequest
+    from drivemamba.core.schemas import RigRequest
 
     cameras = {name: {"intrinsics": k.tolist(), "cam_to_ego": t.tolist()} for name, (k, t) in drive.rig.items()}
     return RigRequest.model_validate({"cameras": cameras})
@@ -78,13 +78,13 @@ def predict(
     """Every frame of ``drives`` through ``runtime`` in the server's data plane, scene after scene."""
     from tqdm import tqdm
 
-    from drivemamba.server.dataplane import DataPlane, Options
-    from drivemamba.server.schemas import FrameMeta
-    from drivemamba.server.settings import ServerSettings
+    from drivemamba.core.schemas import FrameMeta
+    from drivemamba.engine.dataplane import DataPlane, Options
+    from drivemamba.engine.settings import EngineSettings
 
     # One frame at a time: latency per frame is the model's, not a batch's; the stream limits
     # (time gap, pose jump) are the server's defaults, so resets happen where a server's would.
-    settings = ServerSettings(max_batch=1, max_queue_delay_ms=0, warmup_frames=warmup_frames, max_streams=1)
+    settings = EngineSettings(max_batch=1, max_queue_delay_ms=0, warmup_frames=warmup_frames, max_streams=1)
     plane = DataPlane(settings, runtime=runtime)
     plane.load()
     options = Options(score_threshold=0.0, top_k=top_k)
@@ -126,6 +126,38 @@ def resolve_split(split: str | None) -> str | None:
     return SPLIT_ALIASES.get(split, split) if split is not None else None
 
 
+class BaselineDataError(ValueError):
+    """The baselines have nothing to train on (a generated folder without synth_train scenes and
+    no ``baseline_train_data``)."""
+
+
+def baseline_train_folder(data: str | Path, version: str | None, baseline_train_data: str | Path | None) -> Path | None:
+    """The folder whose synth_train trains the baselines: ``baseline_train_data`` if given (it
+    must have synth_train scenes), else ``data`` itself; None where ``data`` has no custom
+    synth_train split at all (a nuScenes download: no baselines). BaselineDataError where a generated
+    folder has no synth_train scenes (one made only of held-out scenes) and none was given."""
+    from drivemamba.data.nuscenes_format import VERSION
+
+    def train_scenes(folder: Path) -> list | None:
+        path = folder / (version or VERSION) / "splits.json"
+        return json.loads(path.read_text()).get("synth_train") if path.exists() else None
+
+    if baseline_train_data is not None:
+        folder = Path(baseline_train_data)
+        if not train_scenes(folder):
+            raise BaselineDataError(f"--baseline-train-data {folder}: no synth_train scenes there to train AD-MLP on")
+        return folder
+    scenes = train_scenes(Path(data))
+    if scenes is None:
+        return None
+    if not scenes:
+        raise BaselineDataError(
+            f"{data} has no synth_train scenes to train the baselines on (a folder of held-out scenes): pass "
+            "--baseline-train-data DIR (a generated folder, e.g. the model's training data) or --no-baselines"
+        )
+    return Path(data)
+
+
 def evaluate_model(
     runtime: Runtime,
     data: str | Path,
@@ -135,10 +167,13 @@ def evaluate_model(
     baseline_epochs: int = 300,
     seed: int = 0,
     progress: bool = True,
+    baseline_train_data: str | Path | None = None,
 ) -> tuple[dict, Predictions]:
     """Stream ``split`` of the folder ``data`` through ``runtime`` and score the answers, beside
-    the baselines (trained on synth_train, scored on the same split; left out where the folder
-    has no synth_train, as a nuScenes download): the report and the answers."""
+    the baselines (AD-MLP trained on the synth_train of ``baseline_train_data``, default ``data``
+    itself, all scored on the same split; left out where the folder has no custom splits, as a
+    nuScenes download): the report and the answers. BaselineDataError, before any frame is
+    streamed, where the baselines have nothing to train on."""
     from drivemamba.data.dataset import DriveLogDataset
     from drivemamba.data.drives import drives
     from drivemamba.data.nuscenes_format import VERSION
@@ -146,6 +181,7 @@ def evaluate_model(
     from drivemamba.eval.evaluate import evaluate_results
 
     split = resolve_split(split)
+    train_folder = baseline_train_folder(data, version, baseline_train_data) if baselines else None
     cfg = runtime.config
     dataset = DriveLogDataset(
         data, version=version or VERSION, split=split, width=cfg.image_width, height=cfg.image_height,
@@ -160,14 +196,11 @@ def evaluate_model(
         "metrics": evaluate_results(predictions.results, dataset),
         "latency_ms": {stage: latency_summary(values) for stage, values in predictions.timing_ms.items()},
     }
-    if baselines and "synth_train" in _custom_splits(dataset):
-        report["baselines"] = baseline_table(str(data), version, epochs=baseline_epochs, seed=seed, split=split)
+    if train_folder is not None:
+        report["baselines"] = baseline_table(
+            str(data), version, epochs=baseline_epochs, seed=seed, split=split, train_root=str(train_folder)
+        )
     return report, predictions
-
-
-def _custom_splits(dataset) -> dict:
-    path = dataset.dataroot / dataset.version / "splits.json"
-    return json.loads(path.read_text()) if path.exists() else {}
 
 
 PLANNING_COLUMNS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg")
@@ -234,5 +267,6 @@ def format_report(report: dict) -> str:
             f"{report['latency_ms']['inference']['mean']:.1f} over {total['frames']} frames"
         )
     if baselines:
-        lines.append(f"(baselines trained on {baselines['train_samples']} synth_train samples)")
+        where = f" of {baselines['train_data']}" if baselines.get("train_data") else ""
+        lines.append(f"(baselines trained on {baselines['train_samples']} synth_train samples{where})")
     return "\n".join(lines)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from drivemamba.data import nuscenes_format as nf
-from drivemamba.data.world import SIM_DT, SceneLog, SceneSpec, track_plan
+from drivemamba.data.world import SIM_DT, STEPS_PER_KEYFRAME, SceneLog, SceneSpec, drive_scene, quietly, track_plan
 from drivemamba.eval import closed_loop as cl
 
 
@@ -57,8 +57,17 @@ class SteerLeft:
 
 @pytest.fixture(scope="module")
 def route():
-    # merge: the cheapest scene to simulate; 20 keyframes (9.5 s) of the expert's drive.
+    # merge: the cheapest scene to simulate; no event, so the route is 20 keyframes (9.5 s) of the expert's drive.
     return cl.prepare_route(SceneSpec("r", "merge", 3, 20, "none"))
+
+
+@pytest.fixture(scope="module")
+def obstacle_route():
+    """Merge, a barrier closing the ego's lane ~11 s in; the expert changes lanes past it. At
+    30 m/s the constant-velocity ego is far ahead of the expert. (The scene's first draw makes
+    no route, its expert does not get past the barrier in time: prepare_route simulates the
+    next attempt.)"""
+    return cl.prepare_route(SceneSpec("merge-obstacle", "merge", 10, cl.ROUTE_KEYFRAMES, "obstacle"))
 
 
 def test_track_plan_steers_towards_the_plan_and_holds_its_speed():
@@ -141,6 +150,81 @@ def test_scores_follow_the_leaderboard_rules():
     assert summary["collisions_per_route"] == 0.5
 
 
+def test_a_route_goes_on_past_its_event_and_ignoring_it_does_not_score_100(obstacle_route):
+    route = obstacle_route
+    assert route.log.event_triggered and route.event_site_m is not None
+    assert route.length == pytest.approx(route.event_site_m + cl.ROUTE_BEYOND_M)  # past the 15.5 s point
+    assert route.length > route.run_goal(None) + 10.0
+    expert = cl.drive(route, None)
+    assert expert["outcome"] == "completed" and expert["driving_score"] == 100.0 and expert["event_happened"]
+
+    log, _ = cl.run_route(route, cl.ConstantVelocityPolicy())
+    result = cl.score_run(route, log)
+    assert result["event_happened"] and result["driving_score"] < 100.0 and not result["success"]
+    assert result["outcome"] == "collision" and result["collision"]["kind"] == "static"  # the barrier
+    # The barrier went up where it did for the expert, when the faster ego got there: before the
+    # event's drawn time, at which it would have been past the place.
+    site, expert_site = log.info["event_site"], route.log.info["event_site"]
+    assert site["time"] < route.log.event_time
+    assert np.linalg.norm(np.subtract(site["position"], expert_site["position"])) < 5.0
+
+    # The rule before: the route ended at the expert's 15.5 s position and the event came at its
+    # time. The same driver scored 100 on the same scene.
+    end = (route.spec.num_keyframes - 1) * STEPS_PER_KEYFRAME
+    old = cl.Route(route.spec, route.log, route.path[: end + 1], route.cumulative[: end + 1], route.road)
+    future = cl.route_future_keyframes(route.spec.num_keyframes)
+    old_log = quietly(drive_scene, route.spec, route.log.attempts - 1, cl.RouteDriver(old, cl.ConstantVelocityPolicy()),
+                      future)  # fmt: skip
+    assert cl.score_run(old, old_log)["driving_score"] == 100.0
+
+
+class ClockReplay:
+    """Plans the expert's own trajectory by the clock (where it was 0.5 s, 1 s, ... after the
+    keyframe's time): drives as the expert drove, through the driver hook and the controller."""
+
+    name = "clock replay"
+
+    def start(self, route):
+        self.trace = route.log.info["ego_trace"]
+
+    def plan(self, keyframe, command, history):
+        step = round(keyframe.time / SIM_DT) + STEPS_PER_KEYFRAME * np.arange(1, 7)
+        return nf.world_to_ego_xy(self.trace[np.minimum(step, len(self.trace) - 1), :2], keyframe.ego.position,
+                                  keyframe.ego.yaw)  # fmt: skip
+
+
+def test_driving_as_the_expert_drove_completes_the_obstacle_route(obstacle_route):
+    result = cl.drive(obstacle_route, ClockReplay())
+    assert result["outcome"] == "completed" and result["event_happened"], result
+    assert result["driving_score"] == 100.0
+
+
+def test_the_driving_score_interval_is_a_seeded_bootstrap_over_routes():
+    scores = [0.0, 100.0, 60.0, 100.0, 35.0, 0.0, 100.0, 80.0]
+    low, high = cl.bootstrap_ci(scores)
+    assert low < np.mean(scores) < high and 0.0 <= low and high <= 100.0
+    assert cl.bootstrap_ci(scores) == (low, high)  # seeded
+    wide = cl.bootstrap_ci(scores[:4])
+    assert wide[1] - wide[0] > high - low  # fewer routes, a wider interval
+    assert cl.bootstrap_ci([100.0] * 5) == (100.0, 100.0) and cl.bootstrap_ci([42.0]) is None
+    runs = [{"route_completion": s / 100, "collisions": dict.fromkeys(cl.PENALTIES, 0), "off_road_s": 0.0,
+             "driving_score": s, "success": s == 100.0} for s in scores]  # fmt: skip
+    summary = cl.summarize(runs)
+    assert summary["driving_score_ci95"] == (low, high)
+    table = cl.format_table({"a driver": {"summary": summary}})
+    assert "DS 95% CI" in table and f"[{low:.2f}, {high:.2f}]" in table
+
+
+def test_the_default_route_set_has_30_routes_over_every_scene():
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    cl.add_arguments(parser)
+    assert parser.parse_args([]).routes == cl.ROUTE_COUNT >= 30
+    specs = cl.route_specs()
+    assert len(specs) == cl.ROUTE_COUNT and {(s.scenario, s.event) for s in specs} == set(cl.ROUTE_SCENES)
+
+
 def test_route_seeds_are_not_the_generators_scene_seeds():
     from drivemamba.data.generate import GenerateOptions, scene_spec
 
@@ -167,7 +251,10 @@ def test_the_model_drives_a_route_through_the_cli(tmp_path, capsys):
     model = report["drivers"]["model (test-random-0)"]
     assert model["summary"]["routes"] == 1 and len(model["routes"]) == 1
     run = model["routes"][0]
+    assert {"route", "scenario", "event", "route_completion", "collisions", "driving_score", "outcome"} <= set(run)
+    assert (run["route"], run["scenario"], run["event"]) == ("route-00", "merge", "obstacle")
     assert 0.0 <= run["route_completion"] <= 1.0 and 0.0 <= run["driving_score"] <= 100.0
+    assert report["routes"][0]["length_m"] > report["routes"][0]["event_site_m"] and "DS 95% CI" in table
     assert run["outcome"] in ("completed", "collision", "deviated", "timeout")
     assert report["drivers"]["expert"]["summary"]["driving_score"] == 100.0
     assert math.isfinite(run["duration_s"]) and run["duration_s"] > 0

@@ -63,10 +63,8 @@ def test_motion_agrees_with_yaw_and_speed(logs):
 
 
 def test_can_bus_agrees_with_the_motion(logs):
-    from drivemamba.data.world import CAN_BUS_FIELDS
-    from drivemamba.model.config import CAN_BUS_FIELDS as MODEL_FIELDS
+    from drivemamba.core.vocabulary import CAN_BUS_FIELDS
 
-    assert CAN_BUS_FIELDS == MODEL_FIELDS
     field = {name: i for i, name in enumerate(CAN_BUS_FIELDS)}
     log = logs["intersection"]  # a left turn
     can = np.array([k.ego.can_bus for k in log.keyframes])
@@ -191,6 +189,18 @@ def test_events_happen_and_the_expert_copes(scenario, event):
                 x, y = world_to_ego_xy(agents[lead].center[:2], agents[stopped].center[:2], agents[stopped].yaw)
                 passed |= x > 5.0 and abs(y) > 2.5
         assert passed
+    # The event's site (where the closed loop's routes end past it): ahead of the ego when the
+    # event began, and for a standing hazard, that hazard.
+    site = log.info["event_site"]
+    assert log.event_time <= site["time"] < log.event_time + 3.0
+    before = log.keyframes[int(site["time"] / KEYFRAME_DT)]
+    x, y = world_to_ego_xy(np.asarray(site["position"]), before.ego.position, before.ego.yaw)
+    assert 0 < x < 250 and abs(y) < 8
+    standing = {"stopped_vehicle": ("car", "truck", "bus"), "cut_out": ("car", "truck"),
+                "obstacle": ("traffic_cone", "barrier")}.get(event, ())  # fmt: skip
+    if standing:
+        hazards = [a.center[:2] for a in log.keyframes[-1].agents if a.cls in standing and not a.moving]
+        assert min(np.linalg.norm(np.subtract(hazards, site["position"]), axis=1)) < 1e-6
     if event in ("stopped_vehicle", "obstacle", "cut_in", "cut_out", "lead_brake", "pedestrian_crossing"):
         # The expert reacts: it brakes, or it leaves its lane.
         lateral = [
@@ -239,3 +249,91 @@ def test_command_follows_vads_rule(logs):
     assert expected in commands
     if expected != 2:
         assert (1 - expected) not in commands  # never the opposite turn
+
+
+def _fingerprint(log) -> str:
+    """A hash of everything a scene log holds (keyframes, boxes, the ego's trace, its collision,
+    road geometry, map lines), floats rounded to 1e-6 so that the last bit of a libm does not count."""
+    import hashlib
+    import json
+
+    digest = hashlib.sha256()
+
+    def add(values) -> None:
+        digest.update((np.round(np.asarray(values, dtype=np.float64), 6) + 0.0).tobytes())
+
+    digest.update(f"{log.event}|{log.event_triggered}|{log.event_time}|{log.attempts}|{len(log.keyframes)}".encode())
+    for k in log.keyframes:
+        add([k.time, *k.ego.position, k.ego.yaw, *k.ego.can_bus])
+        for a in k.agents:
+            digest.update(f"{a.track_id}{a.cls}{a.moving}".encode())
+            add([*a.center, *a.size, a.yaw, *a.velocity])
+    add(log.info["ego_trace"])
+    digest.update(json.dumps(log.info["ego_collision"], sort_keys=True).encode())
+    digest.update(str(log.info["roadside_objects"]).encode())
+    for polygon in log.lane_surfaces:
+        add(polygon)
+    for line in log.map_lines:
+        digest.update(f"{line.kind}{line.style}".encode())
+        add(line.points)
+    return digest.hexdigest()[:16]
+
+
+# (scenario, event, seed) -> fingerprint of simulate_scene(SceneSpec(.., 12 keyframes, event)): every
+# scenario and every event, lead_brake with a lead already there (u_turn) and with one merged in
+# (highway), an event drawn from the seed (merge, None).
+PINNED_SCENES = {
+    ("highway", "lead_brake", 11): "cecbf10046e27e21",
+    ("u_turn", "lead_brake", 4): "1183252c9a193d84",
+    ("highway", "stopped_vehicle", 11): "02e107eaa35ae70a",
+    ("highway", "obstacle", 11): "8d7b6162d642c0ac",
+    ("highway", "cut_in", 11): "c85857859f882ca3",
+    ("highway", "cut_out", 11): "bf3b788179e431f4",
+    ("two_way", "pedestrian_crossing", 11): "7a76fd1cbcafa435",
+    ("intersection", "crossing_traffic", 5): "697394b0560fcb00",
+    ("merge", "obstacle", 3): "fca9b9265733c99c",
+    ("roundabout", "pedestrian_crossing", 8): "96ba9c21356666f9",
+    ("exit", "stopped_vehicle", 6): "8411768de69ad0cd",
+    ("merge", None, 9): "8ea85c4adf79fa8e",
+}
+
+
+def test_generated_scenes_are_as_before_the_event_scripts_became_functions():
+    """A regression pin, not a check of correctness: the fingerprints were computed by the code
+    before the scripted events moved out of one closure into a function each (``EVENT_SCRIPTS``);
+    the exact float bytes of these 12 scenes, 11 more and a planned-ego drive of each were
+    compared then and found identical. A change that alters any random draw or its order (or a
+    new highway-env) moves them: generated data would then differ from earlier folders'."""
+    from drivemamba.data.world import drive_scene, quietly
+
+    scenes = {key: SceneSpec("fp", key[0], key[2], 12, key[1]) for key in PINNED_SCENES}
+    got = {key: _fingerprint(quietly(simulate_scene, spec)) for key, spec in scenes.items()}
+    assert got == PINNED_SCENES
+
+    def keep_speed(keyframe):  # a driver in place of the expert: the event reacts to it
+        return np.stack([float(keyframe.ego.can_bus[0]) * 0.5 * np.arange(1, 7), np.zeros(6)], axis=1)
+
+    spec = SceneSpec("fp", "two_way", 11, 12, "pedestrian_crossing")
+    assert _fingerprint(quietly(drive_scene, spec, 0, keep_speed)) == "abddfac6fadcfa85"
+
+
+def test_an_unknown_event_is_refused():
+    with pytest.raises(ValueError, match="unknown event"):
+        simulate_scene(SceneSpec("x", "merge", 0, 4, "meteor"))
+
+
+def test_events_log_their_site_and_scenes_run_as_long_as_asked():
+    """The site of a scripted event: where its hazard stands (here a stopped vehicle), known from
+    the moment it begins, carried by the keyframes from then on; a pending event says so."""
+    from drivemamba.data.world import EVENT_SCRIPTS, EVENTS, FUTURE_KEYFRAMES, quietly
+
+    assert set(EVENT_SCRIPTS) == {e for e in EVENTS if e not in ("none", "crossing_traffic")}
+    log = quietly(simulate_scene, SceneSpec("s", "highway", 11, 12, "stopped_vehicle"), 6, FUTURE_KEYFRAMES + 6)
+    assert len(log.keyframes) == 12 + FUTURE_KEYFRAMES + 6
+    site = log.info["event_site"]
+    assert site is not None and log.event_time <= site["time"] < log.event_time + 3.0
+    stopped = [a for a in log.keyframes[-1].agents if not a.moving and a.cls in ("car", "truck", "bus")]
+    assert min(np.linalg.norm(a.center[:2] - site["position"]) for a in stopped) < 1e-6
+    for k in log.keyframes:  # a keyframe is taken before that step's event: the site comes after it
+        assert (k.event_site == site) == (k.time > site["time"]) and (k.event_site is None) == (k.time <= site["time"])
+        assert k.event_pending == (k.time <= site["time"])

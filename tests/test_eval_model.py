@@ -10,9 +10,10 @@ import math
 import numpy as np
 import pytest
 
-from drivemamba.data.dataset import DETECTION_CLASSES, MAP_CLASSES, DriveLogDataset
+from drivemamba.core.schemas import FrameResult
+from drivemamba.core.vocabulary import DETECTION_CLASSES, MAP_CLASSES
+from drivemamba.data.dataset import DriveLogDataset
 from drivemamba.eval.evaluate import detection_submission, evaluate_results
-from drivemamba.server.schemas import FrameResult
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +32,7 @@ def ground_truth_answers(dataset: DriveLogDataset) -> dict[str, FrameResult]:
     for index, token in enumerate(dataset.samples):
         item = dataset.item_without_images(index)
         targets = item["targets"]
-        boxes, motion = targets["boxes"].numpy().astype(np.float64), targets["motion"].numpy().astype(np.float64)
+        boxes, motion = targets["boxes"].astype(np.float64), targets["motion"].astype(np.float64)
         detections = [
             {
                 "query": j,
@@ -45,7 +46,7 @@ def ground_truth_answers(dataset: DriveLogDataset) -> dict[str, FrameResult]:
             }
             for j, (box, label) in enumerate(zip(boxes, targets["labels"].tolist(), strict=True))
         ]
-        elements = zip(targets["map_points"].numpy(), targets["map_labels"].tolist(), strict=True)
+        elements = zip(targets["map_points"], targets["map_labels"].tolist(), strict=True)
         map_elements = [
             {"query": j, "label": MAP_CLASSES[c], "score": 1.0, "points": p.tolist()}
             for j, (p, c) in enumerate(elements)
@@ -147,3 +148,39 @@ def test_eval_command_scores_a_model_beside_the_baselines(folder, tmp_path, caps
     assert 0.0 <= metrics["detection"]["NDS"] <= 1.0 and metrics["planning"]["L2_avg"] > 0.0
     assert report["latency_ms"]["total"]["frames"] == 8 and report["latency_ms"]["inference"]["mean"] > 0
     assert report["baselines"]["val_samples"] == 8
+
+
+@pytest.fixture(scope="module")
+def held_out_folder(tmp_path_factory):
+    """Two generated scenes of 4 keyframes, both held out (synth_val): no synth_train of its own."""
+    from drivemamba.data.generate import GenerateOptions, generate
+
+    out = tmp_path_factory.mktemp("held-out")
+    generate(out, 2, GenerateOptions(seed=1, num_keyframes=4, width=160, height=64, val_every=1))
+    return out
+
+
+def test_a_held_out_folder_is_scored_beside_baselines_trained_on_another(folder, held_out_folder, tmp_path, capsys):
+    from drivemamba.cli import main
+    from drivemamba.eval.baselines import baseline_table
+
+    argv = ["eval", "--variant", "test", "--seed", "0", "--data", str(held_out_folder), "--baseline-epochs", "5"]
+    argv += ["--threads", "1", "--no-progress"]
+    assert main(argv) == 2  # nothing to train the baselines on: said before the model runs
+    assert "--baseline-train-data" in capsys.readouterr().err
+    assert main([*argv, "--baseline-train-data", str(held_out_folder)]) == 2
+    assert "no synth_train scenes" in capsys.readouterr().err
+
+    out = tmp_path / "metrics.json"
+    assert main([*argv, "--baseline-train-data", str(folder), "--out", str(out)]) == 0
+    assert f"synth_train samples of {folder}" in capsys.readouterr().out
+    report = json.loads(out.read_text())  # the whole report
+    assert set(report) >= {"model", "data", "split", "metrics", "latency_ms", "baselines"}
+    assert report["data"] == str(held_out_folder) and report["metrics"]["samples"] == 8
+    baselines = report["baselines"]
+    assert baselines["train_data"] == str(folder)
+    assert baselines["train_samples"] == 8 and baselines["val_samples"] == 8  # folder's 2 training scenes, ours 2
+    # AD-MLP is the one trained on folder's synth_train, scored on the held-out scenes.
+    expected = baseline_table(str(held_out_folder), epochs=5, seed=0, train_root=str(folder))
+    assert baselines["planning"]["AD-MLP"] == pytest.approx(expected["planning"]["AD-MLP"])
+    assert baselines["planning"]["AD-MLP"] != pytest.approx(baselines["planning"]["constant velocity"])
