@@ -27,6 +27,8 @@ relation layer see queries that already hold temporal evidence.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor, nn
 
@@ -173,6 +175,26 @@ class DecoderBlock(nn.Module):
             return task + self.ffn(self.ffn_norm(task + task_pos))
 
 
+@dataclass(frozen=True)
+class TaskGroups:
+    """Where each task's tokens sit in the task sequence, in this order: the agent queries, the
+    point-level map queries, the ego query and the waypoint tokens."""
+
+    agents: slice
+    maps: slice
+    ego: slice
+    waypoints: slice
+
+    @classmethod
+    def of(cls, cfg: DriveMambaConfig) -> TaskGroups:
+        na, nm = cfg.num_agent_queries, cfg.num_map_queries
+        return cls(slice(0, na), slice(na, na + nm), slice(na + nm, na + nm + 1), slice(na + nm + 1, None))
+
+    def split(self, tokens: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """[B, Nt, ...] -> the agents', the map's, the ego's and the waypoints' tokens."""
+        return tokens[:, self.agents], tokens[:, self.maps], tokens[:, self.ego], tokens[:, self.waypoints]
+
+
 class DriveMamba(nn.Module):
     """The whole model; see the module docstring."""
 
@@ -203,6 +225,7 @@ class DriveMamba(nn.Module):
         self.memory_content_norm = memory_ops.MotionLayerNorm(c)
         self.memory_pos_norm = memory_ops.MotionLayerNorm(c)
         self.blocks = nn.ModuleList(DecoderBlock(cfg, i) for i in range(cfg.num_layers))
+        self.groups = TaskGroups.of(cfg)
         task_ids = [AGENT] * cfg.num_agent_queries + [MAP] * cfg.num_map_queries + [EGO] * (1 + cfg.num_waypoints)
         self.register_buffer("task_ids", torch.tensor(task_ids), persistent=False)
 
@@ -238,6 +261,38 @@ class DriveMamba(nn.Module):
         plan = velocity[:, None, :] * times[None, :, None]  # [B, Tw, 2]
         return plan.unsqueeze(1).expand(-1, cfg.num_commands, -1, -1)
 
+    def _sensor_tokens(self, frame: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The frame's sensor tokens, their 3D points and depth (``ImageTokenizer``), with their
+        position embedding (the BEV position of the depth-based point) and the calibration."""
+        image = self.image_tokens(frame["images"], frame["intrinsics"], frame["cam_to_ego"])
+        with section("embeddings"):
+            sensor_xy = image["points"][..., :2]
+            sensor_task = torch.full_like(sensor_xy[0, :, 0], SENSOR, dtype=torch.long)
+            image["pos"] = self.position(sensor_xy, torch.zeros_like(sensor_xy[..., 0]), sensor_task)
+        image["intrinsics"], image["cam_to_ego"] = frame["intrinsics"], frame["cam_to_ego"]
+        return image
+
+    def _task_tokens(
+        self, frame: dict[str, Tensor], image: dict[str, Tensor]
+    ) -> tuple[Tensor, Tensor, Tensor, dict[str, Tensor] | None]:
+        """The task tokens' content [B, Nt, C] in ``TaskGroups`` order, the agents' and map's
+        initial references (metres), and the proposals (``agent_query_init = "proposals"``)."""
+        cfg, batch = self.cfg, frame["can_bus"].shape[0]
+        agent_content, proposals = self.agent_queries.expand(batch, -1, -1), None
+        if cfg.agent_query_init == "proposals":
+            with section("proposals"):
+                proposals = self.agent_proposals(image["tokens"], image["pos"], image["points"])
+            agent_content = agent_content + proposals["content"]
+            agent_ref = proposals["reference"]
+        else:
+            agent_ref = from_unit(self.agent_ref.clamp(0, 1), cfg.detection_range).expand(batch, -1, -1)
+        can_bus = (frame["can_bus"] - self.can_bus_mean) / self.can_bus_std
+        ego = self.ego_query(can_bus).unsqueeze(1)  # [B, 1, C]
+        maps, waypoints = self.map_queries.expand(batch, -1, -1), self.waypoint_queries.expand(batch, -1, -1)
+        task = torch.cat([agent_content, maps, ego, waypoints], dim=1)
+        map_ref = from_unit(self.map_ref.clamp(0, 1), cfg.map_range).expand(batch, -1, -1)
+        return task, agent_ref, map_ref, proposals
+
     def forward(
         self, frame: dict[str, Tensor], state: dict[str, Tensor], denoise_ref: Tensor | None = None
     ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
@@ -253,66 +308,35 @@ class DriveMamba(nn.Module):
         if denoise_ref is not None and (denoise_ref.dim() != 3 or denoise_ref.shape[::2] != (batch, 2)):
             raise ValueError(f"denoise_ref must be [{batch}, Nd, 2], got {list(denoise_ref.shape)}")
         command = frame["command"].clamp(0, cfg.num_commands - 1)
-
-        # sensor tokens and their position embedding (BEV position of the depth-based 3D point)
-        image = self.image_tokens(frame["images"], frame["intrinsics"], frame["cam_to_ego"])
-        with section("embeddings"):
-            sensor_xy = image["points"][..., :2]
-            sensor_task = torch.full_like(sensor_xy[0, :, 0], SENSOR, dtype=torch.long)
-            image["pos"] = self.position(sensor_xy, torch.zeros_like(sensor_xy[..., 0]), sensor_task)
-        image["intrinsics"], image["cam_to_ego"] = frame["intrinsics"], frame["cam_to_ego"]
-
-        # memory seen from this frame, MLN-conditioned on motion (content and positions separately)
+        image = self._sensor_tokens(frame)
+        # the memory seen from this frame, MLN-conditioned on motion (content and positions separately)
         memory = None
         if cfg.use_ltf:
             with section("memory"):
                 memory = self._memory_tokens(state, frame)
-
-        # task tokens and their initial references
-        agent_content = self.agent_queries.expand(batch, -1, -1)
-        if cfg.agent_query_init == "proposals":
-            with section("proposals"):
-                proposals = self.agent_proposals(image["tokens"], image["pos"], image["points"])
-            agent_content = agent_content + proposals["content"]
-            agent_ref = proposals["reference"]
-        else:
-            agent_ref = from_unit(self.agent_ref.clamp(0, 1), cfg.detection_range).expand(batch, -1, -1)
-        can_bus = (frame["can_bus"] - self.can_bus_mean) / self.can_bus_std
-        ego = self.ego_query(can_bus).unsqueeze(1)  # [B, 1, C]
-        task = torch.cat(
-            [
-                agent_content,
-                self.map_queries.expand(batch, -1, -1),
-                ego,
-                self.waypoint_queries.expand(batch, -1, -1),
-            ],
-            dim=1,
-        )
-        map_ref = from_unit(self.map_ref.clamp(0, 1), cfg.map_range).expand(batch, -1, -1)
+        task, agent_ref, map_ref, proposals = self._task_tokens(frame, image)
         plan_ref = self._initial_plan(frame["can_bus"])
         initial_refs = (agent_ref, map_ref, plan_ref)
-
-        outputs: dict[str, Tensor] = {}
-        na, nm = cfg.num_agent_queries, cfg.num_map_queries
         if denoise_ref is not None:
             # Denoising queries start as the mean agent query: a query that knows only where it is.
             dn_ref = denoise_ref.detach()
             dn = self.agent_queries.mean(dim=0).expand(batch, dn_ref.shape[1], -1)
             dn_task = self.task_ids[:1].expand(dn_ref.shape[1])
+
+        outputs: dict[str, Tensor] = {}
         for i, block in enumerate(self.blocks):
             waypoint_xy = plan_ref.gather(1, command.view(-1, 1, 1, 1).expand(-1, 1, cfg.num_waypoints, 2)).squeeze(1)
-            task_xy = torch.cat([agent_ref, map_ref, torch.zeros_like(ego[..., :2]), waypoint_xy], dim=1).detach()
+            ego_xy = agent_ref.new_zeros(batch, 1, 2)  # the ego query sits at the origin
+            task_xy = torch.cat([agent_ref, map_ref, ego_xy, waypoint_xy], dim=1).detach()  # TaskGroups' order
             with section("embeddings"):
                 task_pos = block.position(task_xy, torch.zeros_like(task_xy[..., 0]), self.task_ids)
             task = block(task, task_pos, task_xy, waypoint_xy.detach(), image, memory)
             head_in = task + task_pos if cfg.residual_learning else task
-            agents, maps = head_in[:, :na], head_in[:, na : na + nm]
-            ego_tok, waypoints = head_in[:, na + nm : na + nm + 1], head_in[:, na + nm + 1 :]
             refs = (agent_ref, map_ref, plan_ref) if cfg.iterative_refinement else initial_refs
             # The initial references are learnable (they learn through the first block's boxes);
             # refined ones were detached above.
             with section("heads"):
-                pred = block.heads(agents, maps, ego_tok, waypoints, *refs, command)
+                pred = block.heads(*self.groups.split(head_in), *refs, command)
             if denoise_ref is not None:
                 dn_pos = block.position(dn_ref, torch.zeros_like(dn_ref[..., 0]), dn_task)
                 dn = block.denoise(dn, dn_pos, dn_ref, waypoint_xy.detach(), image)
@@ -333,15 +357,16 @@ class DriveMamba(nn.Module):
             outputs["depth_logits"] = image["depth_logits"]
             # each token's camera ray: the losses place tokens at their ground-truth depth
             outputs["sensor_origins"], outputs["sensor_rays"] = image["origins"], image["rays"]
-            if cfg.agent_query_init == "proposals":
+            if proposals is not None:
                 outputs["proposal_logits"] = proposals["logits"]
                 outputs["proposal_offsets"] = proposals["offsets"]
                 outputs["sensor_points"] = image["points"].detach()
 
         with section("memory"):
             scores = pred["agent_logits"].sigmoid().amax(dim=-1)
+            agents = task[:, self.groups.agents]
             new_state = memory_ops.push(
-                state, task[:, :na], scores, pred["boxes"], frame["ego_to_global"], frame["time_delta"], cfg
+                state, agents, scores, pred["boxes"], frame["ego_to_global"], frame["time_delta"], cfg
             )
         return outputs, new_state
 
