@@ -90,3 +90,31 @@ def test_a_checkpoint_from_before_the_standardisation_loads_as_identity(tmp_path
     save_file(tensors, folder / WEIGHTS)
     with pytest.raises(ValueError, match="does not fit"):
         load_checkpoint(folder)
+
+
+@pytest.fixture(scope="module")
+def held_out_folder(tmp_path_factory):
+    """Four scenes of a seed used nowhere else in the project, every one held out (synth_val)."""
+    from drivemamba.data.generate import GenerateOptions, generate
+
+    out = tmp_path_factory.mktemp("held-out")
+    generate(out, 4, GenerateOptions(seed=4711, num_keyframes=10, val_every=1), workers=2)
+    return out
+
+
+def test_the_shipped_model_beats_constant_velocity_and_detects_on_held_out_scenes(held_out_folder):
+    """Real inference of the embedded model on scenes it never saw: its plan's L2 is below
+    constant velocity's, and at least one class has a detection AP above 0."""
+    from drivemamba.data.dataset import DriveLogDataset
+    from drivemamba.engine.models import load_runtime
+    from drivemamba.engine.settings import EngineSettings
+    from drivemamba.eval.baselines import constant_velocity_plan, load_samples, score_plan
+    from drivemamba.eval.offline import evaluate_model
+
+    runtime = load_runtime(EngineSettings(runtime="torch"))
+    report, _ = evaluate_model(runtime, held_out_folder, split="synth_val", baselines=False, progress=False)
+    samples = load_samples(DriveLogDataset(held_out_folder, split="synth_val"))
+    constant_velocity = score_plan(constant_velocity_plan(samples), samples)
+    planning, detection = report["metrics"]["planning"], report["metrics"]["detection"]
+    assert planning["L2_avg"] < constant_velocity["L2_avg"], (planning, constant_velocity)
+    assert max(detection["per_class_AP"].values()) > 0, detection["per_class_AP"]
