@@ -43,7 +43,7 @@ def _loadtest(args: argparse.Namespace) -> int:
                 timeout_s=args.timeout,
                 verify=args.cacert or True,
                 min_requests=args.min_requests,
-                progress=not args.quiet,
+                progress=not args.no_progress,
             )
         )
     except (ServerError, httpx.TransportError) as error:
@@ -83,7 +83,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds before a request counts as failed")
     parser.add_argument("--json", default=None, metavar="FILE", help="write the levels' figures as JSON")
     parser.add_argument("--csv", default=None, metavar="FILE", help="write one CSV row per level")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--no-progress", "--quiet", dest="no_progress", action="store_true", help="no progress bar (as the others')"
+    )
     parser.set_defaults(func=_loadtest)
     register_replay(subparsers)
 

@@ -202,9 +202,16 @@ class DataPlane:
     # --- frames -----------------------------------------------------------------------------
 
     async def infer(
-        self, stream_id: str, parts: dict[str, bytes], meta: FrameMeta, options: Options, started: float
+        self,
+        stream_id: str,
+        parts: dict[str, bytes],
+        meta: FrameMeta,
+        options: Options,
+        started: float,
+        transport: str = "in_process",
     ) -> dict:
-        """Decode a frame's images and run it (``started``: ``time.perf_counter()`` at arrival)."""
+        """Decode a frame's images and run it (``started``: ``time.perf_counter()`` at arrival;
+        ``transport``: the metrics' label of who asked)."""
         runtime, table, _ = self.require_ready()
         table.check_order(table.get(stream_id), meta.timestamp)  # 404 and 409 before any decoding (checked again later)
         cfg = runtime.config
@@ -216,7 +223,7 @@ class DataPlane:
         finally:
             self.incoming -= 1
         decode_s = time.perf_counter() - t0
-        return await self.infer_arrays(stream_id, images, meta, options, started, decode_s)
+        return await self.infer_arrays(stream_id, images, meta, options, started, decode_s, transport)
 
     async def infer_arrays(
         self,
@@ -226,6 +233,7 @@ class DataPlane:
         options: Options,
         started: float,
         decode_s: float = 0.0,
+        transport: str = "in_process",
     ) -> dict:
         """Run one frame of decoded images (uint8 [cameras, 3, H, W]) for a stream: the result JSON."""
         run = await self.step_frame(stream_id, images, meta)
@@ -235,8 +243,8 @@ class DataPlane:
         body = postprocess.result_body(run.outputs, runtime.config, run.command, options.score_threshold, options.top_k)
         postprocess_s = time.perf_counter() - t0
         total_s = time.perf_counter() - started
-        self.observe(decode=decode_s, queue=run.queue_s, inference=run.inference_s, postprocess=postprocess_s)
-        self.observe(total=total_s)
+        stages = {"decode": decode_s, "queue": run.queue_s, "inference": run.inference_s, "postprocess": postprocess_s}
+        self.metrics.observe_frame(transport, total_s, **stages)
         info = runtime.info
         return {
             "stream_id": stream_id,
@@ -266,12 +274,13 @@ class DataPlane:
         can_bus = np.zeros(cfg.can_bus_dim, dtype=np.float32)
         if meta.can_bus is not None:
             if len(meta.can_bus) != cfg.can_bus_dim:
-                raise errors.invalid(f"can_bus must hold {cfg.can_bus_dim} numbers: {', '.join(CAN_BUS_FIELDS)}")
+                message = f"can_bus must hold {cfg.can_bus_dim} numbers: {', '.join(CAN_BUS_FIELDS)}"
+                raise errors.invalid(message, code="invalid_meta")
             can_bus[:] = meta.can_bus
         try:
             command = meta.command_index()
         except ValueError as error:
-            raise errors.invalid(str(error)) from None
+            raise errors.invalid(str(error), code="invalid_meta") from None
 
         stream = table.get(stream_id)
         self.incoming += 1
@@ -301,8 +310,3 @@ class DataPlane:
             inference_s=step.inference_s,
             batch_size=step.batch_size,
         )
-
-    def observe(self, **stage_seconds: float) -> None:
-        """Record per-frame stage times (decode, queue, inference, postprocess, total)."""
-        for stage, seconds in stage_seconds.items():
-            self.metrics.stage_seconds.labels(stage).observe(seconds)

@@ -166,6 +166,9 @@ def _fit_ad_mlp(samples: Sequence[PlanningSample], epochs: int, seed: int, hidde
     y = torch.tensor(np.stack([s.future for s in samples]), dtype=torch.float32).reshape(len(samples), -1)
     mask = torch.tensor(np.stack([np.repeat(s.future_valid, 2) for s in samples]), dtype=torch.float32)
     mean, std = x.mean(0), x.std(0).clamp_min(1e-3)
+    # The one-hot command (_features' last 3 columns) goes in as it is: standardised, a command
+    # absent from a small training set (std 0, clamped to 1e-3) would reach the net at z = 1000.
+    mean[-3:], std[-3:] = 0.0, 1.0
     model = nn.Sequential(nn.Linear(x.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                           nn.Linear(hidden, PLAN_STEPS * 2))  # fmt: skip
     optimiser = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4)

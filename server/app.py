@@ -15,7 +15,11 @@ Around every request, ``RequestContext`` (plain ASGI, outermost) gives it an ID 
 ``X-Request-ID`` or a new one, echoed back), refuses a body over the limit with 413 before the
 app reads it, checks the bearer token when one is set (all but the health endpoints),
 and records the metrics and a JSON log line. Every error is ``{"error": {"code", "message",
-"request_id"}}`` (under ``/v2``: the protocol's ``{"error": "message"}``).
+"request_id"}}`` (under ``/v2``: the protocol's ``{"error": "message"}``); the codes are one
+vocabulary, ``engine/errors.py``'s ``CODES``. A rig must be sent as ``Content-Type:
+application/json`` (415 otherwise, saying so). A client that hangs up before its request is read
+is no server error: it is logged at info level without a traceback and counted as status 499
+(nginx's "client closed request").
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ import uuid
 from collections.abc import AsyncIterator, Callable
 from typing import Annotated
 
-from fastapi import FastAPI, Path, Query, Request
+from fastapi import APIRouter, FastAPI, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
@@ -155,8 +159,9 @@ class RequestContext:
             route = scope.get("route")
             route_path = getattr(route, "path", "unmatched")
             seconds = time.perf_counter() - started
-            self.metrics.requests.labels(scope["method"], route_path, str(status)).inc()
-            self.metrics.request_seconds.labels(route_path).observe(seconds)
+            transport = "kserve_rest" if scope["path"] == "/v2" or scope["path"].startswith("/v2/") else "rest"
+            self.metrics.requests.labels(transport, scope["method"], route_path, str(status)).inc()
+            self.metrics.request_seconds.labels(transport, route_path).observe(seconds)
             log.log(
                 logging.DEBUG if scope["path"] in PROBE_PATHS else logging.INFO,
                 "%s %s %d",
@@ -226,19 +231,19 @@ def create_app(
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        grpc_server = None
+        grpc_transport = None
         if settings.grpc_port:
             from drivemamba.server.kserve_grpc import start_grpc
 
-            grpc_server = await start_grpc(plane, settings)
+            grpc_transport = await start_grpc(plane, settings)
             log.info("gRPC (KServe v2) on %s:%d", settings.host, settings.grpc_port)
         loading = asyncio.create_task(_load(plane, on_fatal))
         sweeping = asyncio.create_task(_sweep(plane, min(5.0, settings.idle_timeout_s / 4)))
         try:
             yield
         finally:
-            if grpc_server is not None:
-                await grpc_server.stop(settings.graceful_shutdown_s)
+            if grpc_transport is not None:
+                await grpc_transport.stop(settings.graceful_shutdown_s)
             sweeping.cancel()
             loading.cancel()
             await asyncio.to_thread(plane.close)
@@ -248,56 +253,58 @@ def create_app(
         version=__version__,
         summary="3D detection, motion, map and planning from six cameras, with per-stream temporal memory",
         lifespan=lifespan,
-        responses=ERROR_RESPONSES,
     )
     app.state.plane = plane
     app.add_middleware(RequestContext, settings=settings, metrics=plane.metrics)
     _add_error_handlers(app)
-    app.include_router(kserve_router(plane))
+    app.include_router(kserve_router(plane))  # its errors are the protocol's: documented there
+    native = APIRouter(responses=ERROR_RESPONSES)
 
     # --- health and metrics -----------------------------------------------------------------
 
-    @app.get("/healthz", response_model=Health, tags=["health"])
+    @native.get("/healthz", response_model=Health, tags=["health"])
     async def healthz() -> Health:
         return Health(status="ok")
 
-    @app.get("/readyz", response_model=Health, tags=["health"], responses={503: {"model": Health}})
+    @native.get("/readyz", response_model=Health, tags=["health"], responses={503: {"model": Health}})
     async def readyz() -> Response:
         if plane.ready:
             return JSONResponse(Health(status="ready").model_dump())
         status, detail = ("failed", plane.load_error) if plane.load_error else ("loading", None)
         return JSONResponse(Health(status=status, detail=detail).model_dump(), status_code=503)
 
-    @app.get("/metrics", tags=["health"], response_class=Response)
+    @native.get("/metrics", tags=["health"], response_class=Response)
     async def metrics() -> Response:
         return Response(plane.metrics.render(), media_type=plane.metrics.content_type)
 
     # --- model and streams ------------------------------------------------------------------
 
-    @app.get("/v1/model", response_model=ModelInfo, tags=["model"])
+    @native.get("/v1/model", response_model=ModelInfo, tags=["model"])
     async def model_info() -> ModelInfo:
         return plane.model_info()
 
-    @app.get("/v1/streams", response_model=StreamList, tags=["streams"])
+    @native.get("/v1/streams", response_model=StreamList, tags=["streams"])
     async def list_streams() -> StreamList:
         return plane.list_streams()
 
-    @app.put("/v1/streams/{stream_id}", response_model=StreamInfo, tags=["streams"], status_code=200)
+    @native.put("/v1/streams/{stream_id}", response_model=StreamInfo, tags=["streams"], status_code=200)
     async def put_stream(stream_id: StreamId, rig: RigRequest) -> JSONResponse:
         """Register a stream's camera rig, or reset an existing stream (201 when new)."""
         info, created = await plane.register_stream(stream_id, rig)
         return JSONResponse(info.model_dump(), status_code=201 if created else 200)
 
-    @app.get("/v1/streams/{stream_id}", response_model=StreamInfo, tags=["streams"])
+    @native.get("/v1/streams/{stream_id}", response_model=StreamInfo, tags=["streams"])
     async def get_stream(stream_id: StreamId) -> StreamInfo:
         return plane.stream_info(stream_id)
 
-    @app.delete("/v1/streams/{stream_id}", status_code=204, tags=["streams"], response_class=Response)
+    @native.delete("/v1/streams/{stream_id}", status_code=204, tags=["streams"], response_class=Response)
     async def delete_stream(stream_id: StreamId) -> Response:
         plane.delete_stream(stream_id)
         return Response(status_code=204)
 
-    @app.post("/v1/streams/{stream_id}/frames", response_model=FrameResult, tags=["streams"], openapi_extra=FRAME_BODY)
+    @native.post(
+        "/v1/streams/{stream_id}/frames", response_model=FrameResult, tags=["streams"], openapi_extra=FRAME_BODY
+    )
     async def post_frame(
         request: Request,
         stream_id: StreamId,
@@ -310,9 +317,10 @@ def create_app(
             score_threshold=settings.score_threshold if score_threshold is None else score_threshold,
             top_k=settings.top_k if top_k is None else top_k,
         )
-        result = await plane.infer(stream_id, parts, meta, options, started=request.state.started)
+        result = await plane.infer(stream_id, parts, meta, options, started=request.state.started, transport="rest")
         return JSONResponse(result)
 
+    app.include_router(native)
     return app
 
 
@@ -365,20 +373,36 @@ def _add_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, error: RequestValidationError) -> JSONResponse:
-        return reply(request, 422, "invalid_request", errors.describe(list(error.errors())))
+        problems = list(error.errors())
+        route = request.scope.get("route")
+        content_type = request.headers.get("content-type", "")
+        json_body = getattr(route, "body_field", None) is not None
+        if json_body and not _is_json(content_type) and any(p.get("loc", ())[:1] == ("body",) for p in problems):
+            given = f"Content-Type {content_type!r}" if content_type else "no Content-Type"
+            message = f"the body must be JSON: send Content-Type: application/json (the request has {given})"
+            return reply(request, 415, "unsupported_media_type", message)
+        for p in problems:
+            if p.get("type") == "json_invalid":
+                p["msg"] = f"not JSON: {p.get('ctx', {}).get('error', 'a decode error')}"
+        return reply(request, 422, "invalid_request", errors.describe(problems))
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
         if isinstance(error.__cause__, ClientDisconnect):  # FastAPI's "error parsing the body" of a JSON body
             return client_gone(request)
         codes = {400: "bad_request", 404: "not_found", 405: "method_not_allowed", 413: "body_too_large"}
-        code = codes.get(error.status_code, f"http_{error.status_code}")
+        code = codes.get(error.status_code, "bad_request" if error.status_code < 500 else "internal_error")
         return reply(request, error.status_code, code, str(error.detail), error.headers)
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, error: Exception) -> JSONResponse:
         log.exception("unhandled error", extra={"request_id": getattr(request.state, "request_id", None)})
         return reply(request, 500, "internal_error", f"{type(error).__name__}: {error}")
+
+
+def _is_json(content_type: str) -> bool:
+    kind = content_type.split(";", 1)[0].strip().lower()
+    return kind == "application/json" or (kind.startswith("application/") and kind.endswith("+json"))
 
 
 async def _load(plane: DataPlane, on_fatal: Callable[[], None] | None) -> None:

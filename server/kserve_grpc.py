@@ -10,12 +10,22 @@ stream answered in order, one response per request, an error as the response's
 those of the REST side (``kserve.py``: ``run_request``). With a bearer token set, every call
 but ServerLive and ServerReady needs ``authorization: Bearer <token>`` metadata.
 
-``start_grpc(plane, settings)`` starts a ``grpc.aio`` server on the app's event loop.
+Beside it, the standard health service (``grpc.health.v1.Health``, from grpcio-health-checking
+when it is installed; open, as ServerReady is): the server (``""``) and
+``inference.GRPCInferenceService`` say NOT_SERVING until the model is loaded and warmed up,
+SERVING then, and NOT_SERVING again from the start of shutdown.
+
+``start_grpc(plane, settings)`` starts a ``grpc.aio`` server on the app's event loop and returns
+a ``GrpcTransport``, whose ``stop(grace)`` shuts it down.
 """
 
 from __future__ import annotations
 
+import asyncio
+import inspect
+import logging
 import secrets
+import time
 from collections.abc import AsyncIterator
 
 import grpc
@@ -25,8 +35,8 @@ from tritonclient.grpc import model_config_pb2, service_pb2, service_pb2_grpc
 from drivemamba import __version__
 from drivemamba.engine import errors
 from drivemamba.engine.dataplane import DataPlane
+from drivemamba.engine.metrics import Metrics
 from drivemamba.server.kserve import (
-    DATATYPES,
     MODEL_VERSION,
     NAMES_OF,
     answer_parameters,
@@ -34,10 +44,15 @@ from drivemamba.server.kserve import (
     check_outputs,
     model_inputs,
     model_outputs,
+    numpy_dtype,
+    observe,
     platform,
     run_request,
 )
 from drivemamba.server.settings import ServerSettings
+
+log = logging.getLogger("drivemamba.server")
+SERVICE = "inference.GRPCInferenceService"
 
 STATUS = {
     400: grpc.StatusCode.INVALID_ARGUMENT,
@@ -50,9 +65,14 @@ STATUS = {
     429: grpc.StatusCode.RESOURCE_EXHAUSTED,
     503: grpc.StatusCode.UNAVAILABLE,
 }
-CONTENTS = {  # the InferTensorContents field of each datatype
+CONTENTS = {  # the InferTensorContents field of each datatype (FP16 travels as raw_input_contents only)
     "BOOL": "bool_contents",
     "UINT8": "uint_contents",
+    "UINT16": "uint_contents",
+    "UINT32": "uint_contents",
+    "UINT64": "uint64_contents",
+    "INT8": "int_contents",
+    "INT16": "int_contents",
     "INT32": "int_contents",
     "INT64": "int64_contents",
     "FP32": "fp32_contents",
@@ -61,7 +81,8 @@ CONTENTS = {  # the InferTensorContents field of each datatype
 
 
 def _parameters(parameters) -> dict:
-    return {key: getattr(value, value.WhichOneof("parameter_choice")) for key, value in parameters.items()}
+    chosen = {key: value.WhichOneof("parameter_choice") for key, value in parameters.items()}
+    return {key: getattr(parameters[key], field) for key, field in chosen.items() if field is not None}
 
 
 def _parameter(value) -> service_pb2.InferParameter:
@@ -75,14 +96,16 @@ def _parameter(value) -> service_pb2.InferParameter:
 def _tensors(request: service_pb2.ModelInferRequest) -> dict[str, np.ndarray]:
     tensors = {}
     for index, tensor in enumerate(request.inputs):
+        dtype = numpy_dtype(tensor.name, tensor.datatype)
+        if not request.raw_input_contents and tensor.datatype not in CONTENTS:
+            raise errors.bad_request(f"input {tensor.name!r}: {tensor.datatype} travels in raw_input_contents only")
         try:
-            dtype = np.dtype(DATATYPES[tensor.datatype])
             shape = list(tensor.shape)
             if request.raw_input_contents:
                 array = np.frombuffer(request.raw_input_contents[index], dtype=dtype).reshape(shape)
             else:
                 array = np.asarray(getattr(tensor.contents, CONTENTS[tensor.datatype]), dtype=dtype).reshape(shape)
-        except (KeyError, IndexError, ValueError) as error:
+        except (IndexError, ValueError, OverflowError) as error:
             raise errors.bad_request(f"input {tensor.name!r}: {type(error).__name__}: {error}") from None
         tensors[tensor.name] = array
     return tensors
@@ -172,10 +195,14 @@ class InferenceService(service_pb2_grpc.GRPCInferenceServiceServicer):
         return service_pb2.ModelConfigResponse(config=config)
 
     async def _infer(self, request: service_pb2.ModelInferRequest) -> service_pb2.ModelInferResponse:
+        started = time.perf_counter()
         check_model(self.plane, request.model_name, request.model_version)
         parameters = _parameters(request.parameters)
         check_outputs(self.plane, [o.name for o in request.outputs])
-        run, stream_id = await run_request(self.plane, _tensors(request), parameters)
+        tensors = _tensors(request)
+        decode_s = time.perf_counter() - started
+        run, stream_id = await run_request(self.plane, tensors, parameters)
+        t0 = time.perf_counter()
         names = [o.name for o in request.outputs] or list(run.outputs)
         response = service_pb2.ModelInferResponse(model_name=request.model_name, model_version=MODEL_VERSION)
         response.id = request.id
@@ -185,6 +212,7 @@ class InferenceService(service_pb2_grpc.GRPCInferenceServiceServicer):
             response.raw_output_contents.append(array.tobytes())
         for key, value in answer_parameters(parameters, run, stream_id).items():
             response.parameters[key].CopyFrom(_parameter(value))
+        observe(self.plane, "grpc", started, decode_s, run, time.perf_counter() - t0)
         return response
 
     async def ModelInfer(self, request, context):
@@ -203,15 +231,126 @@ class InferenceService(service_pb2_grpc.GRPCInferenceServiceServicer):
                 yield service_pb2.ModelStreamInferResponse(error_message=error.message)
 
 
-async def start_grpc(plane: DataPlane, settings: ServerSettings) -> grpc.aio.Server:
+RPC_KINDS = {  # a handler's attribute: (the metric's method label, the handler's factory)
+    "unary_unary": ("unary", grpc.unary_unary_rpc_method_handler),
+    "unary_stream": ("server_stream", grpc.unary_stream_rpc_method_handler),
+    "stream_unary": ("client_stream", grpc.stream_unary_rpc_method_handler),
+    "stream_stream": ("bidi_stream", grpc.stream_stream_rpc_method_handler),
+}
+
+
+def _code_name(context: grpc.aio.ServicerContext, error: BaseException | None) -> str:
+    """The status an RPC ended with: the code it set (or aborted with), else OK, CANCELLED or UNKNOWN."""
+    code = context.code()
+    if isinstance(code, grpc.StatusCode):
+        return code.name
+    if isinstance(code, int):
+        return next((c.name for c in grpc.StatusCode if c.value[0] == code), str(code))
+    if error is None:
+        return "OK"
+    return "CANCELLED" if isinstance(error, asyncio.CancelledError) else "UNKNOWN"
+
+
+class MetricsInterceptor(grpc.aio.ServerInterceptor):
+    """Counts and times every RPC, as ``RequestContext`` does every HTTP request (``engine/metrics.py``)."""
+
+    def __init__(self, metrics: Metrics) -> None:
+        self.metrics = metrics
+
+    def _done(self, route: str, kind: str, started: float, context, error: BaseException | None) -> None:
+        self.metrics.in_flight.dec()
+        self.metrics.requests.labels("grpc", kind, route, _code_name(context, error)).inc()
+        self.metrics.request_seconds.labels("grpc", route).observe(time.perf_counter() - started)
+
+    async def intercept_service(self, continuation, handler_call_details):
+        handler = await continuation(handler_call_details)
+        if handler is None:
+            return None
+        route = handler_call_details.method
+        attribute = next(a for a in RPC_KINDS if getattr(handler, a) is not None)
+        kind, factory = RPC_KINDS[attribute]
+        behaviour = getattr(handler, attribute)
+
+        if inspect.isasyncgenfunction(behaviour):
+
+            async def wrapped(request, context):
+                started, error = time.perf_counter(), None
+                self.metrics.in_flight.inc()
+                try:
+                    async for response in behaviour(request, context):
+                        yield response
+                except BaseException as caught:
+                    error = caught
+                    raise
+                finally:
+                    self._done(route, kind, started, context, error)
+
+        else:
+
+            async def wrapped(request, context):
+                started, error = time.perf_counter(), None
+                self.metrics.in_flight.inc()
+                try:
+                    return await behaviour(request, context)
+                except BaseException as caught:
+                    error = caught
+                    raise
+                finally:
+                    self._done(route, kind, started, context, error)
+
+        return factory(
+            wrapped, request_deserializer=handler.request_deserializer, response_serializer=handler.response_serializer
+        )
+
+
+class GrpcTransport:
+    """The started gRPC server, and the health service that follows the plane's readiness."""
+
+    def __init__(self, server: grpc.aio.Server, plane: DataPlane, health) -> None:
+        self.server = server
+        self.health = health
+        self._tracking = asyncio.create_task(self._track(plane)) if health is not None else None
+
+    async def _track(self, plane: DataPlane) -> None:
+        from grpc_health.v1 import health_pb2
+
+        while not plane.ready:
+            await asyncio.sleep(0.1)
+        for service in ("", SERVICE):
+            await self.health.set(service, health_pb2.HealthCheckResponse.SERVING)
+
+    async def stop(self, grace: float | None) -> None:
+        if self._tracking is not None:
+            self._tracking.cancel()
+            await self.health.enter_graceful_shutdown()
+        await self.server.stop(grace)
+
+
+async def _health_service(server: grpc.aio.Server):
+    """``grpc.health.v1.Health`` on ``server``, both services NOT_SERVING; None without grpcio-health-checking."""
+    try:
+        from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+    except ImportError:
+        log.warning("no grpc.health.v1 service: grpcio-health-checking is not installed")
+        return None
+    servicer = health.aio.HealthServicer()
+    for service in ("", SERVICE):
+        await servicer.set(service, health_pb2.HealthCheckResponse.NOT_SERVING)
+    health_pb2_grpc.add_HealthServicer_to_server(servicer, server)
+    return servicer
+
+
+async def start_grpc(plane: DataPlane, settings: ServerSettings) -> GrpcTransport:
     """The gRPC server on ``settings.host:grpc_port``, started."""
     server = grpc.aio.server(
+        interceptors=[MetricsInterceptor(plane.metrics)],
         options=[
             ("grpc.max_receive_message_length", settings.max_body_bytes),
             ("grpc.max_send_message_length", 64 * 1024 * 1024),
-        ]
+        ],
     )
     service_pb2_grpc.add_GRPCInferenceServiceServicer_to_server(InferenceService(plane, settings.token), server)
+    health = await _health_service(server)
     address = f"{settings.host}:{settings.grpc_port}"
     if settings.tls:
         from pathlib import Path
@@ -223,4 +362,4 @@ async def start_grpc(plane: DataPlane, settings: ServerSettings) -> grpc.aio.Ser
     if port == 0:
         raise RuntimeError(f"cannot listen for gRPC on {address}")
     await server.start()
-    return server
+    return GrpcTransport(server, plane, health)

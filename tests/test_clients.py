@@ -92,3 +92,14 @@ def test_the_async_client_posts_frames(server):
 
     result = asyncio.run(run())
     assert result.stream_id == "veh-3" and result.memory.reset and len(result.detections) <= 3
+
+
+@pytest.mark.parametrize("flag", ["--no-progress", "--quiet"])
+def test_loadtest_takes_no_progress_as_the_other_commands_do(server, capsys, flag):
+    from drivemamba.cli import main
+
+    argv = ["loadtest", "--server", server, "--token", "t0k", "--concurrency", "1", "--duration", "0.5"]
+    assert main([*argv, "--warmup", "0", "--min-requests", "1", flag]) == 0
+    captured = capsys.readouterr()
+    assert "%|" not in captured.err and "level" not in captured.err  # no tqdm bar
+    assert captured.out.strip()  # the table

@@ -184,3 +184,30 @@ def test_a_held_out_folder_is_scored_beside_baselines_trained_on_another(folder,
     expected = baseline_table(str(held_out_folder), epochs=5, seed=0, train_root=str(folder))
     assert baselines["planning"]["AD-MLP"] == pytest.approx(expected["planning"]["AD-MLP"])
     assert baselines["planning"]["AD-MLP"] != pytest.approx(baselines["planning"]["constant velocity"])
+
+
+def _planning_sample(speed: float, command: int, rng: np.random.Generator):
+    from drivemamba.eval.baselines import PlanningSample
+    from drivemamba.eval.metrics import MotionSample, Obstacles
+
+    t = np.arange(1, 7) * 0.5
+    future = np.stack([speed * t, {0: -0.4, 1: 0.4, 2: 0.0}[command] * t**2], axis=-1)
+    past = np.stack([-speed * np.arange(4, 0, -1) * 0.5, np.zeros(4)], axis=-1)
+    status = np.array([speed, speed, 0.0, rng.normal(0, 0.1), 0.0, 0.0, 0.0])
+    empty = MotionSample(np.zeros((0, 2)), [], np.zeros((0, 1, 12, 2)), np.zeros((0, 2)), [], np.zeros((0, 12, 2)),
+                         np.zeros((0, 12), bool))  # fmt: skip
+    return PlanningSample(status, command, past, future, np.ones(6, bool), Obstacles.empty(6), empty)
+
+
+def test_ad_mlp_stays_sane_for_a_command_its_small_training_set_never_saw():
+    from drivemamba.eval.baselines import score_plan, train_ad_mlp
+
+    rng = np.random.default_rng(3)
+    train = [_planning_sample(float(rng.uniform(5, 15)), int(rng.integers(1, 3)), rng) for _ in range(24)]  # no 0
+    unseen = [_planning_sample(float(rng.uniform(5, 15)), 0, rng) for _ in range(8)]
+    seen = [_planning_sample(float(rng.uniform(5, 15)), 2, rng) for _ in range(8)]
+    predict = train_ad_mlp(train, epochs=100, seed=0)
+    plan = predict(unseen)
+    assert np.isfinite(plan).all() and np.abs(plan).max() < 3 * 15 * 3  # within 3x the fastest 3 s drive
+    unseen_l2, seen_l2 = score_plan(plan, unseen)["L2_avg"], score_plan(predict(seen), seen)["L2_avg"]
+    assert unseen_l2 < min(seen_l2 + 3.0, 5.0), (unseen_l2, seen_l2)  # a few metres off, not a kilometre

@@ -351,7 +351,7 @@ def test_limits_token_request_ids_streams_and_metrics(server):
             "# TYPE drivemamba_batch_size histogram",
             "# TYPE drivemamba_stream_resets_total counter",
             "drivemamba_streams ",
-            'drivemamba_requests_total{method="GET",route="/v1/streams/{stream_id}",status="404"}',
+            'drivemamba_requests_total{method="GET",route="/v1/streams/{stream_id}",status="404",transport="rest"}',
         ):
             assert line in metrics
 
@@ -417,8 +417,8 @@ def test_tritonclient_runs_a_sequence_over_the_open_inference_protocol(server, r
         assert (parameters["reset"], parameters["frame_index"]) == (k == 0, k)
         for name, want in expected[k].items():
             np.testing.assert_allclose(result.as_numpy(name)[0], want, atol=ATOL, rtol=0, err_msg=f"{name} @ {k}")
-    assert_error(client(server).get("/v1/streams/seq-77"), 404)  # the sequence ended
-
+    with pytest.raises(InferenceServerException, match="has not started"):  # the sequence ended
+        triton_client.infer("drivemamba", inputs(frames[1], with_rig=False), sequence_id=77, headers=dict(auth))
     with pytest.raises(InferenceServerException, match="has not started"):
         triton_client.infer("drivemamba", inputs(frames[0], with_rig=True), sequence_id=78, headers=dict(auth))
     alone = triton_client.infer(  # no sequence: empty memory, JSON tensors both ways
@@ -487,7 +487,8 @@ def test_tritonclient_over_grpc_streams_a_sequence_and_gets_the_runtime_results(
         assert error is None, error
         for name, want in expected[k].items():
             np.testing.assert_allclose(result.as_numpy(name)[0], want, atol=ATOL, rtol=0, err_msg=f"{name} @ {k}")
-    assert_error(client(server).get("/v1/streams/seq-90"), 404)  # the sequence ended
+    with pytest.raises(triton.InferenceServerException, match="has not started"):  # the sequence ended
+        grpc_client.infer("drivemamba", inputs(frames[1], False), sequence_id=90, headers=metadata)
 
 
 def metric(base: str, name: str) -> float:
