@@ -140,3 +140,30 @@ def test_the_client_extra_installs_without_torch_and_replays_and_loadtests(
         assert load.returncode == 0, load.stdout + load.stderr
         levels = json.loads((tmp_path / "load.json").read_text())
         assert levels["levels"] and all(lv["frames"] > 0 and lv["errors"] == {} for lv in levels["levels"])
+
+
+def _python(version: str) -> str | None:
+    """An interpreter of that version on this machine (on the PATH, or one pyenv installed)."""
+    pyenv = sorted(Path.home().glob(f".pyenv/versions/{version}*/bin/python{version}"))
+    for found in [shutil.which(f"python{version}"), *map(str, pyenv)]:
+        if found and subprocess.run([found, "--version"], capture_output=True).returncode == 0:
+            return found
+    return None
+
+
+@pytest.mark.skipif(_python("3.13") is None, reason="no Python 3.13 on this machine")
+def test_the_core_installs_and_imports_on_python_3_13_with_numpy_2(wheel, tmp_path):
+    """The base install (no extras) is the torch-free core; away from nuscenes-devkit's numpy pin
+    it takes numpy 2 on Python 3.13."""
+    venv = tmp_path / "py313"
+    subprocess.run([_python("3.13"), "-m", "venv", str(venv)], check=True)
+    python = venv / "bin" / "python"
+    subprocess.run([str(python), "-m", "pip", "install", "-q", str(wheel)], check=True)
+    script = (
+        "import numpy, drivemamba.core.config as c, drivemamba.core.contract as k, drivemamba.core.schemas as s; "
+        "cfg = c.DriveMambaConfig.variant('nano'); "
+        "print(numpy.__version__.split('.')[0], [x.name for x in k.frame_spec(cfg)][0], "
+        "s.FrameMeta.model_validate({'timestamp': 1.0, 'ego_to_global': numpy.eye(4).tolist()}).command_index())"
+    )
+    out = subprocess.run([str(python), "-c", script], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["2", "images", "2"]
