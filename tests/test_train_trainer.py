@@ -199,6 +199,24 @@ def test_a_run_standardises_the_can_bus_by_its_training_data(folder, tmp_path):
     assert torch.equal(trainer.model.can_bus_mean, mean) and torch.equal(trainer.model.can_bus_std, std)
 
 
+def test_training_lowers_the_loss(tmp_path):
+    """The default suite's check that training learns (the slow test below asks for 10x in 240
+    steps): 30 passes over a two-frame scene take the test model's loss below 0.6x its start
+    (measured: 77.6 -> 37.7)."""
+    frames, epochs = 2, 30
+    drive = tmp_path / "two"
+    options = GenerateOptions(
+        seed=5, num_keyframes=frames, width=CFG.image_width, height=CFG.image_height, scenarios=("highway",)
+    )
+    generate(drive, 1, options)
+    out = str(tmp_path / "run")
+    run = train(CFG, TrainOptions(data=str(drive), out=out, epochs=epochs, batch_size=1, lr=1e-3, progress=False))
+    losses = [r["loss"] for r in read_log(run / "log.csv")]
+    assert len(losses) == frames * epochs
+    first, last = sum(losses[:frames]) / frames, sum(losses[-frames:]) / frames
+    assert last < 0.6 * first, (first, last)
+
+
 @pytest.mark.slow
 def test_the_test_model_overfits_one_scene(tmp_path):
     frames, epochs = 4, 60  # 240 steps
