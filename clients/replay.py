@@ -247,7 +247,12 @@ def run_replay_command(args: argparse.Namespace) -> int:
         print(f"drivemamba replay: {error}", file=sys.stderr)
         return 2
     if not drives:
-        print("drivemamba replay: no scenes to replay", file=sys.stderr)
+        from drivemamba.data.nuscenes_format import split_scene_counts
+
+        counts = split_scene_counts(args.data, args.version or VERSION)
+        known = ", ".join(f"{name} ({count} scenes)" for name, count in counts.items()) or "none of its own"
+        where = f"split {args.split!r} of {args.data}" if args.split else str(args.data)
+        print(f"drivemamba replay: no scenes to replay in {where}; its splits: {known}", file=sys.stderr)
         return 2
     run = replay(args.server, drives, args.streams, args.rate, args.token, not args.no_progress, model)
     report = write_outputs(run, drives, args.out, args.render_scene)

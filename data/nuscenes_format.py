@@ -167,6 +167,18 @@ def split_sample_tokens(nusc, split: str) -> list[str]:
     return [s["token"] for s in nusc.sample if nusc.get("scene", s["scene_token"])["name"] in scenes]
 
 
+def split_scene_counts(dataroot, version: str = VERSION) -> dict[str, int]:
+    """The folder's custom splits (``<version>/splits.json``) and how many scenes each holds;
+    empty where the folder has none (a nuScenes download: its splits are the devkit's)."""
+    import json
+    from pathlib import Path
+
+    path = Path(dataroot) / version / "splits.json"
+    if not path.is_file():
+        return {}
+    return {name: len(scenes) for name, scenes in json.loads(path.read_text()).items()}
+
+
 __all__ = [
     "ANNOTATION_RADIUS_M",
     "DEPTH_SCALE",
@@ -181,6 +193,7 @@ __all__ = [
     "driving_command",
     "rotation_quaternion",
     "split_sample_tokens",
+    "split_scene_counts",
     "static_tables",
     "token",
     "visibility_token",

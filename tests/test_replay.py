@@ -99,3 +99,17 @@ def test_replay_reports_a_refused_frame_and_keeps_going(server, eval_drive_folde
     assert report["wall_s"] >= 1.5  # real rate: a scene's 4 frames span 1.5 s of recording
     assert report["rendering"].endswith(f"replay_{second}.png")  # a scene answered in full is the one shown
     assert np.isfinite(report["metrics"]["planning"]["L2_avg"])
+
+
+def test_replay_of_an_empty_split_names_the_splits_the_folder_has(server, eval_drive_folder, tmp_path, capsys):
+    data = tmp_path / "train-only"
+    shutil.copytree(eval_drive_folder, data)
+    splits = data / "v1.0-drivemamba" / "splits.json"
+    held_out = json.loads(splits.read_text())
+    splits.write_text(json.dumps({"synth_train": held_out["synth_train"], "synth_val": []}))
+    argv = ["replay", "--server", server, "--data", str(data), "--split", "test", "--out", str(tmp_path / "out")]
+    assert main([*argv, "--no-progress"]) == 2
+    captured = capsys.readouterr()
+    assert "no scenes to replay in split 'test'" in captured.err
+    assert "synth_train (2 scenes), synth_val (0 scenes)" in captured.err
+    assert "frame/s" not in captured.err and "|" not in captured.err  # no progress bar
