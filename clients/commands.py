@@ -3,7 +3,9 @@
 
 Exit status of ``loadtest``: 0 when every frame was answered, 1 when some were refused or failed
 (they are counted in the table, by status), 2 when the run could not start (the server did not
-tell its model or refused the streams).
+tell its model or refused the streams). A level that did not settle within ``--max-trials``
+windows is warned about on stderr (and marked ``stable`` false), not an error: perf_analyzer
+stops there, we keep the figures of its last windows.
 """
 
 from __future__ import annotations
@@ -21,13 +23,31 @@ def _loadtest(args: argparse.Namespace) -> int:
     from drivemamba.clients import loadtest
     from drivemamba.clients.client import ServerError
 
-    try:
-        levels = loadtest.parse_range(args.concurrency)
-    except ValueError as error:
-        raise SystemExit(f"drivemamba loadtest: --concurrency: {error}") from None
-    streams = args.streams or max(levels)
-    if max(levels) > streams:
-        raise SystemExit(f"drivemamba loadtest: concurrency {max(levels)} needs at least as many --streams")
+    if args.max_trials < 1:
+        raise SystemExit("drivemamba loadtest: --max-trials must be at least 1")
+    if not args.stability_percentage > 0:
+        raise SystemExit("drivemamba loadtest: --stability-percentage must be positive")
+    if not args.duration > 0:
+        raise SystemExit("drivemamba loadtest: --duration must be positive")
+    if args.perf_analyzer_data:
+        return _perf_analyzer_data(args)
+    rates = None
+    if args.request_rate_range is not None:
+        try:
+            rates = loadtest.parse_rate_range(args.request_rate_range)
+        except ValueError as error:
+            raise SystemExit(f"drivemamba loadtest: --request-rate-range: {error}") from None
+        levels: list[int] = []
+        streams = args.streams or loadtest.RATE_STREAMS
+    else:
+        args.concurrency = args.concurrency or "1:4:1"  # the default, where --request-rate-range is not given
+        try:
+            levels = loadtest.parse_range(args.concurrency)
+        except ValueError as error:
+            raise SystemExit(f"drivemamba loadtest: --concurrency: {error}") from None
+        streams = args.streams or max(levels)
+        if max(levels) > streams:
+            raise SystemExit(f"drivemamba loadtest: concurrency {max(levels)} needs at least as many --streams")
     options = {k: v for k, v in (("top_k", args.top_k), ("score_threshold", args.score_threshold)) if v is not None}
     try:
         info, results = asyncio.run(
@@ -44,37 +64,101 @@ def _loadtest(args: argparse.Namespace) -> int:
                 verify=args.cacert or True,
                 min_requests=args.min_requests,
                 progress=not args.no_progress,
+                request_rates=rates,
+                stability_percentage=args.stability_percentage,
+                max_trials=args.max_trials,
             )
         )
     except (ServerError, httpx.TransportError) as error:
         print(f"drivemamba loadtest: could not start against {args.server}: {error}", file=sys.stderr)
         return 2
-    title = f"{info['name']} ({info['runtime']}) at {args.server}: {streams} streams, {args.duration:g} s per level"
+    title = (
+        f"{info['name']} ({info['runtime']}) at {args.server}: {streams} streams, windows of {args.duration:g} s, "
+        f"stable within {args.stability_percentage:g}% over 3 windows (at most {args.max_trials})"
+    )
     loadtest.print_table(results, title)
+    for line in loadtest.stability_warnings(results, args.stability_percentage):
+        print(f"drivemamba loadtest: {line}", file=sys.stderr)
     settings = {k: v for k, v in vars(args).items() if k not in ("func", "token")} | {"streams": streams}
     if args.json:
         loadtest.write_json(args.json, info, results, settings)
     if args.csv:
-        loadtest.write_csv(args.csv, results)
+        loadtest.write_csv(args.csv, results, args.csv_format)
     return 1 if any(r.error_count for r in results) else 0
+
+
+def _perf_analyzer_data(args: argparse.Namespace) -> int:
+    """``--perf-analyzer-data FILE``: write perf_analyzer's --input-data for the server's model, run no load."""
+    import asyncio
+
+    import httpx
+
+    from drivemamba.clients import loadtest
+    from drivemamba.clients.client import ServerError
+
+    if args.perf_analyzer_steps < 1:
+        raise SystemExit("drivemamba loadtest: --perf-analyzer-steps must be at least 1")
+    streams = args.streams or loadtest.RATE_STREAMS
+    try:
+        info = asyncio.run(
+            loadtest.write_perf_analyzer_input_data(
+                args.server,
+                args.perf_analyzer_data,
+                streams,
+                args.perf_analyzer_steps,
+                args.seed,
+                token=args.token,
+                verify=args.cacert or True,
+                timeout_s=args.timeout,
+            )
+        )
+    except (ServerError, httpx.TransportError) as error:
+        print(f"drivemamba loadtest: could not ask {args.server} for its model: {error}", file=sys.stderr)
+        return 2
+    print(
+        f"wrote {args.perf_analyzer_data}: {streams} data streams of {args.perf_analyzer_steps} steps for "
+        f"{info['name']}; run: perf_analyzer -m drivemamba -u HOST:PORT --input-data {args.perf_analyzer_data}"
+    )
+    return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "loadtest",
-        help="load-test a server: frames/s, latency percentiles and the client/server split per concurrency",
-        description="For each concurrency level, keep that many frames of different streams in flight for "
-        "--duration seconds (after --warmup) and print frames/s, latency mean/std/p50/p90/p95/p99/max, the "
-        "server's timing split and the errors by status. Exit 0: all answered; 1: errors; 2: could not start.",
+        help="load-test a server: frames/s, latency percentiles and the client/server split per load level",
+        description="For each level (a concurrency: that many frames of different streams in flight; or a request "
+        "rate: frames sent on a fixed schedule), measure windows of --duration seconds (after --warmup) until the "
+        "last 3 agree within --stability-percentage (at most --max-trials windows), and print frames/s, latency "
+        "mean/std/p50/p90/p95/p99/max, the server's timing split and the errors by status. --csv-format "
+        "perf_analyzer writes Triton perf_analyzer's -f CSV. Exit 0: all answered; 1: errors; 2: could not start.",
     )
     parser.add_argument("--server", default="http://127.0.0.1:8000", help="the server's base URL")
-    parser.add_argument("--streams", type=int, default=0, help="streams to register (default: the top concurrency)")
-    parser.add_argument("--concurrency", default="1:4:1", help="frames in flight: A, A:B or A:B:STEP (default 1:4:1)")
-    parser.add_argument("--duration", type=float, default=10.0, help="measured seconds per level")
-    parser.add_argument("--warmup", type=float, default=2.0, help="uncounted seconds before each level's window")
     parser.add_argument(
-        "--min-requests", type=int, default=3, help="a level's window stays open until this many answers are in"
+        "--streams", type=int, default=0,
+        help="streams to register (default: the top concurrency; 4 with --request-rate-range)",
+    )  # fmt: skip
+    load = parser.add_mutually_exclusive_group()
+    load.add_argument(
+        "--concurrency", default=None, help="frames in flight (closed loop): A, A:B or A:B:STEP (default 1:4:1)"
     )
+    load.add_argument(
+        "--request-rate-range", default=None, metavar="A:B:STEP",
+        help="frames/s sent on a fixed schedule (open loop), A, A:B or A:B:STEP; not with --concurrency",
+    )  # fmt: skip
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds of each measurement window")
+    parser.add_argument("--warmup", type=float, default=2.0, help="uncounted seconds before each level's windows")
+    parser.add_argument(
+        "--min-requests", type=int, default=3, help="a window stays open until this many answers are in"
+    )
+    parser.add_argument(
+        "--stability-percentage", type=float, default=10.0,
+        help="a level is stable when max/min of the last 3 windows' frames/s and mean latency are within this %% "
+        "(default 10)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--max-trials", type=int, default=10,
+        help="windows per level at most (default 10; under 3: stability is not judged)",
+    )  # fmt: skip
     parser.add_argument("--token", default=os.environ.get("DRIVEMAMBA_TOKEN"), help="bearer token [DRIVEMAMBA_TOKEN]")
     parser.add_argument("--cacert", default=None, metavar="FILE", help="CA bundle of an https:// server's certificate")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic images and poses")
@@ -83,6 +167,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds before a request counts as failed")
     parser.add_argument("--json", default=None, metavar="FILE", help="write the levels' figures as JSON")
     parser.add_argument("--csv", default=None, metavar="FILE", help="write one CSV row per level")
+    parser.add_argument(
+        "--csv-format", choices=("native", "perf_analyzer"), default="native",
+        help="native: every figure (default); perf_analyzer: perf_analyzer -f's columns, in us, sorted by throughput",
+    )  # fmt: skip
+    parser.add_argument(
+        "--perf-analyzer-data", default=None, metavar="FILE",
+        help="instead of a load test, write an --input-data JSON for perf_analyzer -m drivemamba (--streams data "
+        "streams, default 4) for the server's model",
+    )  # fmt: skip
+    parser.add_argument(
+        "--perf-analyzer-steps", type=int, default=20, help="steps (requests) of each --perf-analyzer-data stream"
+    )
     parser.add_argument(
         "--no-progress", "--quiet", dest="no_progress", action="store_true", help="no progress bar (as the others')"
     )

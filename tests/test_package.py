@@ -134,7 +134,7 @@ def test_the_client_extra_installs_without_torch_and_replays_and_loadtests(
         assert "metrics" in json.loads((tmp_path / "replay" / "metrics.json").read_text())
         load = subprocess.run(
             [str(cli), "loadtest", "--server", url, "--concurrency", "2", "--duration", "2", "--warmup", "0",
-             "--json", str(tmp_path / "load.json"), "--quiet"],
+             "--max-trials", "1", "--json", str(tmp_path / "load.json"), "--quiet"],
             capture_output=True, text=True,
         )  # fmt: skip
         assert load.returncode == 0, load.stdout + load.stderr
