@@ -115,4 +115,4 @@ def check(tensors: dict[str, Any], specs: list[TensorSpec], what: str) -> int:
         dtype = _dtype_name(t)
         if dtype != s.dtype and not (s.dtype == "uint8" and dtype.startswith(("float", "bfloat"))):
             raise ValueError(f"{what}[{s.name!r}] must be {s.dtype}, got {dtype}")
-    return int(batch or 0)
+    return 0 if batch is None else batch  # not int(): under torch.export the batch stays symbolic

@@ -21,7 +21,9 @@ def _export(args: argparse.Namespace) -> int:
     else:
         model, name = load_checkpoint(default_checkpoint()), "drivemamba-nano"
     path = export_onnx(model, args.out, batch_size=args.batch_size, model_name=args.name or name, scan=args.scan)
-    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    data = path.with_name(path.name + ".data")
+    size = path.stat().st_size + (data.stat().st_size if data.exists() else 0)
+    print(f"wrote {path} ({size / 1e6:.1f} MB{', weights in ' + data.name if data.exists() else ''})")
     return 0
 
 
@@ -35,7 +37,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     source.add_argument("--variant", help="a variant with random weights (for tests and benchmarks)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random weights of --variant")
     parser.add_argument("--out", required=True, help="the .onnx file to write")
-    parser.add_argument("--batch-size", type=int, default=1, help="streams per call (fixed in the graph)")
+    parser.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="streams per call fixed in the graph (default: a dynamic batch axis, any number of streams)",
+    )
     parser.add_argument("--name", help="the model name stored in the file's metadata")
     parser.add_argument(
         "--scan",

@@ -12,7 +12,10 @@ on first use, like the ``native`` backend), whose kernel reads the node's inputs
 output in onnxruntime's own buffers. The same export makes each direction's causal convolution
 and SiLU one node, ``drivemamba::CausalConv1dSiLU``, on the same rows (in onnxruntime a grouped
 Conv with a Transpose either side cost ~1.3 ms a direction for nano). The plain export
-(``scan="plain"``, the default) stays the portable file; the benchmark measures both.
+(``scan="plain"``, the default) stays the portable file; the benchmark measures both. Both
+kernels take every size, the batch included, from their inputs at each call (and the torch
+operators' fake implementations keep the input's shape), so the nodes sit in a graph with a
+dynamic batch axis as they do in a fixed one.
 
 Pieces: the torch custom operators (``drivemamba.model.fused_ops``; the model calls them when
 its scan backend is ``"fused_op"``, as export sets it), their translation to the ONNX node for

@@ -3,7 +3,9 @@
 - ``OnnxRuntime`` runs an exported file (``onnx_export``) in an onnxruntime session set up for
   CPU latency: all graph optimisations, a fixed number of intra-op threads, one inter-op
   thread, and spinning off by default (a server idles between frames, and spinning threads
-  would steal the cores from the request handlers).
+  would steal the cores from the request handlers). A file with the dynamic batch axis (the
+  export's default) runs any number of streams per step; an older or ``batch_size=n`` export
+  runs exactly its n (``RuntimeInfo.batch_size``).
 - ``TorchRuntime`` runs the PyTorch model in eager mode with the native scan, or compiled with
   torch.compile as an option.
 
@@ -23,7 +25,7 @@ import numpy as np
 import torch
 
 from drivemamba.core.config import DriveMambaConfig
-from drivemamba.core.contract import frame_spec, names, output_spec, state_spec
+from drivemamba.core.contract import check, frame_spec, names, output_spec, state_spec
 from drivemamba.model.drivemamba import DriveMamba, example_frame
 
 Arrays = dict[str, np.ndarray]
@@ -35,7 +37,7 @@ class RuntimeInfo:
     version: str
     runtime: str  # "onnxruntime" or "torch"
     config: DriveMambaConfig
-    batch_size: int | None  # fixed batch of the graph, None when any batch works
+    batch_size: int | None  # fixed batch of the graph, None when any batch works (dynamic exports, torch)
     extra: dict = field(default_factory=dict)
 
 
@@ -79,7 +81,7 @@ class OnnxRuntime(Runtime):
     def __init__(self, path: str | Path, threads: int | None = None, spinning: bool = False) -> None:
         import onnxruntime as ort
 
-        from drivemamba.export.onnx_export import NEXT, read_metadata
+        from drivemamba.export.onnx_export import DYNAMIC, NEXT, read_metadata
 
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -97,12 +99,13 @@ class OnnxRuntime(Runtime):
         load_seconds = time.perf_counter() - start
         meta = self.session.get_modelmeta().custom_metadata_map
         cfg = DriveMambaConfig.from_dict(json.loads(meta["drivemamba.config"]))
+        batch = meta.get("drivemamba.batch_size", DYNAMIC)
         self.info = RuntimeInfo(
             name=meta.get("drivemamba.name", "drivemamba"),
             version=meta.get("drivemamba.version", "?"),
             runtime="onnxruntime",
             config=cfg,
-            batch_size=int(meta["drivemamba.batch_size"]),
+            batch_size=None if batch == DYNAMIC else int(batch),
             extra={
                 "path": str(path),
                 "load_seconds": load_seconds,
@@ -110,15 +113,30 @@ class OnnxRuntime(Runtime):
                 "scan": meta.get("drivemamba.scan", "plain"),
             },
         )
+        self._frame_specs, self._state_specs = frame_spec(cfg), state_spec(cfg)
+        self._dtypes = {s.name: np.dtype(s.dtype) for s in [*self._frame_specs, *self._state_specs]}
         self._inputs = [i.name for i in self.session.get_inputs()]
         self._outputs = [o.name for o in self.session.get_outputs()]
-        self._state_names = names(state_spec(cfg))
+        self._state_names = names(self._state_specs)
         self._output_names = names(output_spec(cfg))
         self._next = NEXT
 
     def step(self, frame: Arrays, state: Arrays) -> tuple[Arrays, Arrays]:
+        """One frame for each of the B streams (every array's first axis, B rows alike) -> the
+        outputs and the next state, B rows each. ValueError for arrays off the contract, frame
+        and state of different batches, or a B other than a fixed-batch graph's."""
+        batch = check(frame, self._frame_specs, "frame")
+        if check(state, self._state_specs, "state") != batch:
+            raise ValueError("frame and state have different batch sizes")
+        fixed = self.info.batch_size
+        if fixed is not None and batch != fixed:
+            raise ValueError(f"this graph was exported for batch {fixed}, got {batch} streams")
         feeds = {**frame, **state}
-        values = self.session.run(self._outputs, {k: feeds[k] for k in self._inputs})
+        # onnxruntime reads a C-contiguous array of the graph's dtype in place (no copy here then);
+        # anything else is converted once: a strided view copied, float images (0..255) cast to uint8.
+        values = self.session.run(
+            self._outputs, {k: np.ascontiguousarray(feeds[k], dtype=self._dtypes[k]) for k in self._inputs}
+        )
         results = dict(zip(self._outputs, values, strict=True))
         outputs = {k: results[k] for k in self._output_names}
         new_state = {k: results[self._next + k] for k in self._state_names}

@@ -2,13 +2,26 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import onnx
 import pytest
 import torch
 
 from drivemamba.core.config import DriveMambaConfig
-from drivemamba.export.onnx_export import export_onnx, graph_input_names, graph_output_names, read_metadata
+from drivemamba.export import onnx_export
+from drivemamba.export.onnx_export import (
+    EXTERNAL_DATA_BYTES,
+    cached_export,
+    check_batch_axis,
+    export_onnx,
+    graph_input_names,
+    graph_output_names,
+    needs_external_data,
+    read_metadata,
+    weight_bytes,
+)
 from drivemamba.export.runtime import OnnxRuntime, TorchRuntime
 from drivemamba.model.drivemamba import DriveMamba, example_frame
 
@@ -36,10 +49,12 @@ def test_export_fused(tmp_path_factory):
     return exported("test", tmp_path_factory, scan="fused")
 
 
-def moving_frames(cfg, n):
+def moving_frames(cfg, n, batch=1, seed=0, command=2):
+    """n frames of ``batch`` streams driving forward 4 m a frame (each row its own images and pose)."""
     frames = []
     for k in range(n):
-        f = {name: t.numpy() for name, t in example_frame(cfg, 1, seed=k).items()}
+        f = {name: t.numpy() for name, t in example_frame(cfg, batch, seed=seed + k).items()}
+        f["command"][:] = command
         if k:
             f["ego_to_global"] = frames[0]["ego_to_global"].copy()
             f["ego_to_global"][:, :3, 3] += 4.0 * k * f["ego_to_global"][:, :3, 0]
@@ -47,10 +62,10 @@ def moving_frames(cfg, n):
     return frames
 
 
-def assert_runtimes_agree(model: DriveMamba, path: str, frames: int = 5) -> None:
+def assert_runtimes_agree(model: DriveMamba, path: str, frames: int = 5, batch: int = 1) -> None:
     onnx_rt, torch_rt = OnnxRuntime(path, threads=2), TorchRuntime(model)
-    s_onnx, s_torch = onnx_rt.initial_state(1), torch_rt.initial_state(1)
-    for k, frame in enumerate(moving_frames(model.cfg, frames)):
+    s_onnx, s_torch = onnx_rt.initial_state(batch), torch_rt.initial_state(batch)
+    for k, frame in enumerate(moving_frames(model.cfg, frames, batch)):
         out_onnx, s_onnx = onnx_rt.step(frame, s_onnx)
         out_torch, s_torch = torch_rt.step(frame, s_torch)
         for name in COMPARED:
@@ -70,11 +85,16 @@ def test_the_file_is_valid_and_carries_its_metadata(test_export):
     assert all(n.domain in ("", "ai.onnx") for n in proto.graph.node)  # stock operators only
     meta = read_metadata(path)
     assert meta["drivemamba.name"] == "test-test"
-    assert DriveMambaConfig.from_dict(__import__("json").loads(meta["drivemamba.config"])) == model.cfg
+    assert DriveMambaConfig.from_dict(json.loads(meta["drivemamba.config"])) == model.cfg
+    # the batch is one symbolic axis, first in every input and output
+    assert meta["drivemamba.batch_size"] == "dynamic"
+    for value in [*proto.graph.input, *proto.graph.output]:
+        assert value.type.tensor_type.shape.dim[0].dim_param == "batch", value.name
 
 
-def test_onnxruntime_and_torch_agree_over_five_streamed_frames(test_export):
-    assert_runtimes_agree(*test_export)
+@pytest.mark.parametrize("batch", [1, 2])
+def test_onnxruntime_and_torch_agree_over_five_streamed_frames(test_export, batch):
+    assert_runtimes_agree(*test_export, batch=batch)
 
 
 def test_the_fused_scan_is_one_node_per_scan_and_agrees_with_torch(test_export_fused):
@@ -90,8 +110,60 @@ def test_the_fused_scan_is_one_node_per_scan_and_agrees_with_torch(test_export_f
     assert len(convs) == len(scans) and not [
         n for n in proto.graph.node if n.op_type == "Conv" and n.name.startswith("node_conv1d")
     ]
-    assert read_metadata(path)["drivemamba.scan"] == "fused"
+    meta = read_metadata(path)
+    assert (meta["drivemamba.scan"], meta["drivemamba.batch_size"]) == ("fused", "dynamic")
     assert_runtimes_agree(model, path)
+    assert_runtimes_agree(model, path, frames=3, batch=2)
+
+
+@pytest.mark.parametrize("scan", ["plain", "fused"])
+def test_a_batch_of_three_streams_gives_each_stream_what_it_gets_alone(test_export, test_export_fused, scan):
+    """Three streams (their own images, poses and commands) in one batch over four frames, the
+    memory carried: each row equals that stream run alone with batch 1 on the same file."""
+    model, path = test_export if scan == "plain" else test_export_fused
+    runtime = OnnxRuntime(path, threads=2)
+    assert runtime.info.batch_size is None
+    streams = [moving_frames(model.cfg, 4, seed=10 * s, command=s % 3) for s in range(3)]
+    alone = []
+    for frames in streams:
+        state, answers = runtime.initial_state(1), []
+        for frame in frames:
+            outputs, state = runtime.step(frame, state)
+            answers.append((outputs, state))
+        alone.append(answers)
+    state = runtime.initial_state(3)
+    for k in range(4):
+        frame = {name: np.concatenate([frames[k][name] for frames in streams]) for name in streams[0][k]}
+        outputs, state = runtime.step(frame, state)
+        for s, answers in enumerate(alone):
+            own_outputs, own_state = answers[k]
+            for name in COMPARED:
+                np.testing.assert_allclose(
+                    outputs[name][s : s + 1], own_outputs[name], rtol=RTOL, atol=ATOL, err_msg=f"{name} @ {k}, row {s}"
+                )
+            for name, value in own_state.items():
+                if value.dtype == bool:
+                    np.testing.assert_array_equal(state[name][s : s + 1], value, err_msg=name)
+                else:
+                    np.testing.assert_allclose(state[name][s : s + 1], value, rtol=RTOL, atol=ATOL, err_msg=name)
+    assert state["memory_valid"].all()
+    assert not np.allclose(outputs["plan_commanded"][0], outputs["plan_commanded"][1])  # the rows differ
+
+
+def test_the_runtime_refuses_arrays_off_the_contract(test_export):
+    model, path = test_export
+    runtime = OnnxRuntime(path, threads=1)
+    frame = {name: t.numpy() for name, t in example_frame(model.cfg, 2).items()}
+    with pytest.raises(ValueError, match="different batch sizes"):
+        runtime.step(frame, runtime.initial_state(3))
+    with pytest.raises(ValueError, match="missing"):
+        runtime.step({k: v for k, v in frame.items() if k != "can_bus"}, runtime.initial_state(2))
+    # a strided view of the right values runs (onnxruntime gets a contiguous copy)
+    images = np.ascontiguousarray(np.swapaxes(frame["images"], 3, 4)).swapaxes(3, 4)
+    assert not images.flags.c_contiguous
+    outputs, _ = runtime.step(frame | {"images": images}, runtime.initial_state(2))
+    expected, _ = runtime.step(frame, runtime.initial_state(2))
+    np.testing.assert_array_equal(outputs["boxes"], expected["boxes"])
 
 
 def test_onnxruntime_and_torch_agree_with_the_nano_models_plan_start_and_scan_range(tmp_path_factory):
@@ -109,9 +181,86 @@ def test_onnxruntime_and_torch_agree_for_nano(tmp_path_factory):
 def test_runtime_metadata_and_warmup(test_export):
     model, path = test_export
     runtime = OnnxRuntime(path, threads=1)
-    assert runtime.info.runtime == "onnxruntime" and runtime.info.batch_size == 1
+    assert runtime.info.runtime == "onnxruntime" and runtime.info.batch_size is None  # any batch
     assert runtime.config == model.cfg
     assert runtime.warmup(frames=1) > 0
+
+
+@pytest.mark.slow
+def test_a_fixed_batch_export_runs_that_batch_only(tmp_path):
+    torch.manual_seed(0)
+    model = DriveMamba(DriveMambaConfig.variant("test")).eval()
+    path = export_onnx(model, tmp_path / "fixed.onnx", batch_size=2, scan="fused")
+    proto = onnx.load(str(path))
+    assert {v.type.tensor_type.shape.dim[0].dim_value for v in [*proto.graph.input, *proto.graph.output]} == {2}
+    runtime = OnnxRuntime(path, threads=1)
+    assert read_metadata(path)["drivemamba.batch_size"] == "2" and runtime.info.batch_size == 2
+    assert runtime.warmup(frames=1) > 0
+    frame = {name: t.numpy() for name, t in example_frame(model.cfg, 1).items()}
+    with pytest.raises(ValueError, match="exported for batch 2"):
+        runtime.step(frame, runtime.initial_state(1))
+
+
+def test_the_batch_axis_check_refuses_a_graph_whose_batch_was_specialised():
+    """torch.onnx re-exports with the batch fixed where the model reads it as a Python int;
+    ``check_batch_axis`` (run by every export) turns that into an error."""
+
+    class ReadsTheBatch(torch.nn.Module):
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return x.reshape(int(x.shape[0]), -1) * 2
+
+    class KeepsTheBatch(torch.nn.Module):
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return x.reshape(x.shape[0], -1) * 2
+
+    x = torch.zeros(2, 3, 4)
+    shapes = ({0: torch.export.Dim("batch")},)
+    programs = {
+        module: torch.onnx.export(
+            module().eval(), (x,), input_names=["x"], dynamo=True, dynamic_shapes=shapes, optimize=False, verbose=False
+        )
+        for module in (ReadsTheBatch, KeepsTheBatch)
+    }
+    with pytest.raises(RuntimeError, match=r"batch axis is not 'batch'.*x: 2"):
+        check_batch_axis(programs[ReadsTheBatch].model.graph, None)
+    check_batch_axis(programs[ReadsTheBatch].model.graph, 2)
+    check_batch_axis(programs[KeepsTheBatch].model.graph, None)
+    with pytest.raises(RuntimeError, match="batch axis is not 2"):
+        check_batch_axis(programs[KeepsTheBatch].model.graph, 2)
+
+
+def test_weights_past_the_limit_go_to_external_data():
+    small = DriveMamba(DriveMambaConfig.variant("test"))
+    assert 0 < weight_bytes(small) < EXTERNAL_DATA_BYTES and not needs_external_data(small)
+    assert needs_external_data(small, limit=weight_bytes(small) - 1)
+    with torch.device("meta"):  # 2.4 GB of float32 weights, none of them allocated
+        big = torch.nn.Sequential(torch.nn.Linear(25_000, 24_000), torch.nn.Linear(24_000, 1))
+    assert weight_bytes(big) == 4 * (25_000 * 24_000 + 24_000 + 24_000 + 1) > 2**31
+    assert needs_external_data(big)
+    shared = torch.nn.Linear(10, 10, bias=False)
+    assert weight_bytes(torch.nn.Sequential(shared, shared)) == 400  # a shared weight counts once
+
+
+@pytest.mark.slow
+def test_a_cached_export_past_the_limit_keeps_its_weights_beside_the_graph(tmp_path, monkeypatch, test_export_fused):
+    """The cache's export of a model over the external-data limit (lowered here): the graph and
+    its ``.data`` file in the cache, nothing partial left, and the same answers as the file with
+    the weights inside."""
+    monkeypatch.setenv("DRIVEMAMBA_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(onnx_export, "EXTERNAL_DATA_BYTES", 100_000)
+    model, inside = test_export_fused
+    path = cached_export(model, "test-external", scan="fused")
+    data = path.with_name(path.name + ".data")
+    assert sorted(f.name for f in path.parent.iterdir()) == [path.name, data.name]
+    assert data.stat().st_size > 0.9 * weight_bytes(model) > 100_000
+    assert read_metadata(path)["drivemamba.batch_size"] == "dynamic"
+    assert cached_export(model, "test-external", scan="fused") == path  # the cache's hit
+    external, reference = OnnxRuntime(path, threads=1), OnnxRuntime(inside, threads=1)
+    frame = moving_frames(model.cfg, 1, batch=2)[0]
+    got, _ = external.step(frame, external.initial_state(2))
+    expected, _ = reference.step(frame, reference.initial_state(2))
+    for name in COMPARED:
+        np.testing.assert_array_equal(got[name], expected[name])
 
 
 def _one_scan_session(softplus: int, layout: int | None = None, reverse: int = 0):
