@@ -10,6 +10,16 @@ Every check happens before the commit, so a refused frame leaves the stream as i
 
 ``load`` (blocking, run in a thread by the app's lifespan) builds the runtime, warms it up and
 starts the batcher; until it has finished the plane is not ready (503).
+
+With ``settings.state_store`` the stream table keeps every stream in the store too
+(``streams.py``, ``state_store.py``): ``step_frame`` resolves a stream held elsewhere, refreshes
+it under the lock and saves the new memory with a compare-and-set before committing it.
+``snapshot`` and ``restore`` send a stream's state as safetensors bytes (any server, store or
+not). ``start_drain`` turns readiness off (SIGTERM); ``drain`` then waits for the frames in flight
+and flushes every stream's state to the store, if there is one.
+
+With ``settings.viewer`` on, every frame is also recorded in ``viewer`` (``viewer_cache.py``:
+the last frame of each stream, for the live viewer page); the ``viewer_*`` methods read it.
 """
 
 from __future__ import annotations
@@ -30,7 +40,9 @@ from drivemamba.engine.decode import decode_cameras
 from drivemamba.engine.metrics import Metrics
 from drivemamba.engine.models import describe_source, load_runtime
 from drivemamba.engine.settings import EngineSettings
+from drivemamba.engine.state_store import ModelIdentity, StateCodec, StateStore, open_store
 from drivemamba.engine.streams import Stream, StreamTable
+from drivemamba.engine.viewer_cache import ViewerCache, image_media_type
 from drivemamba.export.runtime import Runtime
 
 log = logging.getLogger("drivemamba.server")
@@ -83,6 +95,9 @@ class DataPlane:
         self.load_error: str | None = None
         self.incoming = 0  # frames between arrival and the end of their model step (the batcher reads it)
         self.warmup_s: float | None = None
+        self.store: StateStore | None = None  # settings.state_store's, once loaded
+        self.draining = False  # SIGTERM: readiness is off, the process is on its way out
+        self.viewer: ViewerCache | None = None  # the live viewer's last frames (None: settings.viewer is off)
 
     # --- life cycle -------------------------------------------------------------------------
 
@@ -100,8 +115,11 @@ class DataPlane:
             max_time_gap_s=s.max_time_gap_s,
             max_pose_jump_m=s.max_pose_jump_m,
             memory_frames=cfg.memory_frames,
+            store=self._open_store(),
+            codec=StateCodec(ModelIdentity.of(runtime.info.name, runtime.info.version, cfg), cfg),
         )
         self.streams.on_expire = lambda stream: self.metrics.expired.inc()
+        self.viewer = ViewerCache(cfg.cameras) if s.viewer else None
         self.batcher = Batcher(
             runtime, s.max_batch, s.max_queue_delay_ms / 1000, s.max_queue, self.metrics, incoming=lambda: self.incoming
         )
@@ -123,9 +141,22 @@ class DataPlane:
         if self.batcher is not None:
             self.batcher.stop()
 
+    def _open_store(self) -> StateStore | None:
+        s = self.settings
+        if not s.state_store:
+            return None
+        store = open_store(s.state_store, ttl_s=s.forget_after_s, timeout_s=s.state_store_timeout_s)
+        try:
+            store.ping()
+            log.info("streams are kept in the state store %s", store.where)
+        except errors.ServerError as error:  # not fatal: its frames answer 503 until it is back
+            log.warning("%s", error.message)
+        self.store = store
+        return store
+
     @property
     def ready(self) -> bool:
-        return self.runtime is not None
+        return self.runtime is not None and not self.draining
 
     def require_ready(self) -> tuple[Runtime, StreamTable, Batcher]:
         if self.runtime is None or self.streams is None or self.batcher is None:
@@ -153,6 +184,8 @@ class DataPlane:
         if self.streams is not None:
             self.streams.sweep()
             self._update_stream_gauges()
+            if self.viewer is not None:
+                self.viewer.keep_only(self.streams.__contains__)
 
     # --- streams ----------------------------------------------------------------------------
 
@@ -175,10 +208,67 @@ class DataPlane:
         _, table, _ = self.require_ready()
         table.delete(stream_id)
         self._update_stream_gauges()
+        if self.viewer is not None:
+            self.viewer.forget(stream_id)
 
     def list_streams(self) -> StreamList:
         _, table, _ = self.require_ready()
         return StreamList(streams=[self._info(s) for s in table.streams()], max_streams=table.max_streams)
+
+    # --- the live viewer ----------------------------------------------------------------------
+
+    def require_viewer(self) -> ViewerCache:
+        self.require_ready()
+        if self.viewer is None:
+            raise errors.not_found("the viewer is off on this server (it runs with --no-viewer)")
+        return self.viewer
+
+    def viewer_streams(self) -> dict:
+        """The viewer's streams table: each stream's info with its frames/s, last reset, latency
+        and last frame, and what the page needs to draw (cameras, classes, default threshold)."""
+        viewer = self.require_viewer()
+        runtime, table, _ = self.require_ready()
+        cfg = runtime.config
+        return {
+            "streams": [
+                {**self._info(stream).model_dump(), **viewer.summary(stream.stream_id)} for stream in table.streams()
+            ],
+            "max_streams": table.max_streams,
+            "model": {
+                "name": runtime.info.name,
+                "runtime": runtime.info.runtime,
+                "cameras": list(cfg.cameras),
+                "image_width": cfg.image_width,
+                "image_height": cfg.image_height,
+                "detection_classes": list(cfg.detection_classes),
+                "map_classes": list(cfg.map_classes),
+            },
+            "score_threshold": self.settings.score_threshold,
+        }
+
+    def viewer_last(self, stream_id: str) -> tuple[bytes, int]:
+        """The JSON of a stream's last frame (answer, rig, ego path) and its key."""
+        viewer = self.require_viewer()
+        _, table, _ = self.require_ready()
+        table.get(stream_id)  # 404 for an unknown stream
+        body = viewer.last_body(stream_id)
+        if body is None:
+            raise errors.not_found(f"stream {stream_id!r} has no frame yet")
+        return body
+
+    def viewer_image(self, stream_id: str, camera: str, key: int | None = None) -> tuple[bytes, str, int]:
+        """A camera's image of a stream's last frame: bytes, media type, the frame's key. With
+        ``key``, 404 unless the last frame is still that one (a newer one has replaced it)."""
+        viewer = self.require_viewer()
+        _, table, _ = self.require_ready()
+        table.get(stream_id)
+        found = viewer.image(stream_id, camera)
+        if found is None:
+            raise errors.not_found(f"stream {stream_id!r} keeps no image of camera {camera!r}")
+        data, last_key = found
+        if key is not None and key != last_key:
+            raise errors.not_found(f"frame {key} of stream {stream_id!r} is gone: the last is {last_key}")
+        return data, image_media_type(data), last_key
 
     def _info(self, stream: Stream) -> StreamInfo:
         assert self.runtime is not None and self.streams is not None
@@ -213,7 +303,10 @@ class DataPlane:
         """Decode a frame's images and run it (``started``: ``time.perf_counter()`` at arrival;
         ``transport``: the metrics' label of who asked)."""
         runtime, table, _ = self.require_ready()
-        table.check_order(table.get(stream_id), meta.timestamp)  # 404 and 409 before any decoding (checked again later)
+        if table.store is None:
+            table.check_order(table.get(stream_id), meta.timestamp)  # 404, 409 before decoding (checked again later)
+        else:
+            await table.resolve(stream_id)  # 404 before decoding; the copy held here may be stale: no order check
         cfg = runtime.config
         check_camera_set(cfg.cameras, parts, "a frame needs one image part per camera", "unknown parts")
         t0 = time.perf_counter()
@@ -223,7 +316,7 @@ class DataPlane:
         finally:
             self.incoming -= 1
         decode_s = time.perf_counter() - t0
-        return await self.infer_arrays(stream_id, images, meta, options, started, decode_s, transport)
+        return await self.infer_arrays(stream_id, images, meta, options, started, decode_s, transport, parts)
 
     async def infer_arrays(
         self,
@@ -234,8 +327,10 @@ class DataPlane:
         started: float,
         decode_s: float = 0.0,
         transport: str = "in_process",
+        encoded: dict[str, bytes] | None = None,
     ) -> dict:
-        """Run one frame of decoded images (uint8 [cameras, 3, H, W]) for a stream: the result JSON."""
+        """Run one frame of decoded images (uint8 [cameras, 3, H, W]) for a stream: the result JSON
+        (``encoded``: the images as they arrived, which the viewer keeps)."""
         run = await self.step_frame(stream_id, images, meta)
         runtime = self.runtime
         assert runtime is not None
@@ -246,7 +341,7 @@ class DataPlane:
         stages = {"decode": decode_s, "queue": run.queue_s, "inference": run.inference_s, "postprocess": postprocess_s}
         self.metrics.observe_frame(transport, total_s, **stages)
         info = runtime.info
-        return {
+        answer = {
             "stream_id": stream_id,
             "frame_index": run.frame_index,
             "timestamp": meta.timestamp,
@@ -262,6 +357,9 @@ class DataPlane:
             "batch_size": run.batch_size,
             "model": {"name": info.name, "version": info.version, "runtime": info.runtime},
         }
+        if self.viewer is not None:
+            self.viewer.record_answer(stream_id, run.frame_index, answer, encoded, total_s * 1000)
+        return answer
 
     async def step_frame(self, stream_id: str, images: np.ndarray, meta: FrameMeta) -> FrameRun:
         """The stateful core: admit the frame, run it in the next batch, commit the new memory."""
@@ -282,12 +380,13 @@ class DataPlane:
         except ValueError as error:
             raise errors.invalid(str(error), code="invalid_meta") from None
 
-        stream = table.get(stream_id)
+        stream = await table.resolve(stream_id)
         self.incoming += 1
         try:
             async with stream.lock:
                 if table.get(stream_id) is not stream:  # deleted or replaced while this frame waited
                     raise errors.not_found(f"stream {stream_id!r} was deleted")
+                await table.refresh(stream)
                 admission = table.admit(stream, meta.timestamp, pose)
                 one = build_frame(
                     images, stream.intrinsics, stream.cam_to_ego, pose, admission.time_delta, can_bus, command
@@ -295,11 +394,19 @@ class DataPlane:
                 frame = stack_frames([one])
                 state = admission.state if admission.state is not None else runtime.initial_state(1)
                 step = await batcher.submit(stream_id, frame, state)
-                frame_index = table.commit(stream, admission, meta.timestamp, pose, step.state)
+                frame_index = await table.save(stream, admission, meta.timestamp, pose, step.state)
         finally:
             self.incoming -= 1
         if admission.reset_reason is not None:
             self.metrics.resets.labels(admission.reset_reason).inc()
+        if self.viewer is not None:
+            if len(self.viewer) >= table.max_streams:  # streams the table displaced since the last sweep
+                self.viewer.keep_only(table.__contains__)
+            latency_ms = (step.queue_s + step.inference_s) * 1000  # until the answer's own
+            self.viewer.record_step(
+                stream_id, frame_index, meta.timestamp, pose, stream.intrinsics, stream.cam_to_ego,
+                admission.reset_reason, latency_ms,
+            )  # fmt: skip
         return FrameRun(
             outputs=step.outputs,
             command=command,
@@ -310,3 +417,62 @@ class DataPlane:
             inference_s=step.inference_s,
             batch_size=step.batch_size,
         )
+
+    # --- snapshots and the drain --------------------------------------------------------------
+
+    async def snapshot(self, stream_id: str) -> bytes:
+        """A stream's state (rig, memory, last timestamp and pose, counts) as safetensors bytes,
+        taken between its frames (and, with a store, at its stored version)."""
+        _, table, _ = self.require_ready()
+        assert table.codec is not None
+        stream = await table.resolve(stream_id)
+        async with stream.lock:
+            if table.get(stream_id) is not stream:
+                raise errors.not_found(f"stream {stream_id!r} was deleted")
+            await table.refresh(stream)
+            return table.codec.encode(table.record(stream))
+
+    async def restore(self, stream_id: str, data: bytes) -> tuple[StreamInfo, bool]:
+        """Register a stream from a snapshot (replacing what it held; written to the store, if any):
+        409 ``model_mismatch`` for another model's, 422 ``invalid_state`` for anything else."""
+        _, table, _ = self.require_ready()
+        assert table.codec is not None
+        record = table.codec.decode(data)
+        record.stream_id = stream_id
+        stream, created = await table.install(stream_id, record)
+        self._update_stream_gauges()
+        return self._info(stream), created
+
+    def start_drain(self) -> None:
+        """Readiness off (SIGTERM): /readyz and the protocol's readiness say not ready; frames still run."""
+        if not self.draining:
+            self.draining = True
+            log.info("draining: readiness is off")
+
+    async def drain(self, timeout_s: float = 30.0) -> None:
+        """Readiness off, wait for the frames in flight (``timeout_s`` at most), then flush every
+        stream's state to the store (if any) and close it. The batcher still runs meanwhile."""
+        self.start_drain()
+        table = self.streams
+        if table is None:
+            return
+
+        async def settled() -> None:
+            for stream in list(table.streams()):
+                async with stream.lock:
+                    pass
+
+        try:
+            await asyncio.wait_for(settled(), timeout_s)
+        except TimeoutError:
+            log.warning("drain: frames still in flight after %.0f s", timeout_s)
+        if self.store is None:
+            log.info("drained: %d streams (no state store: they end with this process)", len(table))
+            return
+        try:
+            counts = await table.flush()
+            log.info("drained: %d streams flushed to the state store (%s)", len(table), counts)
+        except errors.ServerError as error:
+            log.error("drain: the streams' state could not be flushed: %s", error.message)
+        finally:
+            await self.store.close()

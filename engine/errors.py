@@ -13,6 +13,8 @@ branch on, one vocabulary for the whole server, all of them in ``CODES``:
 | 404 | ``not_found`` | no such stream, model, version or route |
 | 405 | ``method_not_allowed`` | a route that does not take this method |
 | 409 | ``out_of_order`` | a frame whose timestamp is not after its stream's last one |
+| 409 | ``stream_conflict`` | another server changed the stream (the state store) while this frame ran: not committed |
+| 409 | ``model_mismatch`` | a stream state (snapshot or stored) of another model, version or config |
 | 413 | ``body_too_large`` | a body over the limit |
 | 415 | ``unsupported_media_type`` | a frame not multipart, an image neither JPEG nor PNG, a rig not JSON |
 | 422 | ``invalid_request`` | a query or path parameter, or a rig, that is not valid |
@@ -22,12 +24,14 @@ branch on, one vocabulary for the whole server, all of them in ``CODES``:
 | 422 | ``camera_set`` | a rig or a frame whose cameras are not the model's |
 | 422 | ``image_size`` | an image that is not the model's size |
 | 422 | ``corrupt_image`` | an image that does not decode |
+| 422 | ``invalid_state`` | a stream state snapshot that is not one (not safetensors, off the contract, inconsistent) |
 | 499 | ``client_closed_request`` | the client hung up before its request was read (nginx's 499) |
 | 500 | ``runtime_error`` | the model failed on a batch |
 | 500 | ``internal_error`` | anything else (a bug) |
 | 503 | ``not_ready`` | the model is loading, or failed to load |
 | 503 | ``too_many_streams`` | the stream table is full |
 | 503 | ``queue_full`` | too many frames are waiting for the model |
+| 503 | ``state_store_unavailable`` | the state store (Redis) does not answer: nothing was run or committed |
 """
 
 from __future__ import annotations
@@ -41,6 +45,8 @@ CODES: dict[str, int] = {
     "not_found": 404,
     "method_not_allowed": 405,
     "out_of_order": 409,
+    "stream_conflict": 409,
+    "model_mismatch": 409,
     "body_too_large": 413,
     "unsupported_media_type": 415,
     "invalid_request": 422,
@@ -50,12 +56,14 @@ CODES: dict[str, int] = {
     "camera_set": 422,
     "image_size": 422,
     "corrupt_image": 422,
+    "invalid_state": 422,
     "client_closed_request": CLIENT_CLOSED_REQUEST,
     "runtime_error": 500,
     "internal_error": 500,
     "not_ready": 503,
     "too_many_streams": 503,
     "queue_full": 503,
+    "state_store_unavailable": 503,
 }
 
 

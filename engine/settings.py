@@ -3,7 +3,9 @@
 Model source, at most one of: ``onnx`` (an exported file, on onnxruntime), ``checkpoint`` (a
 run folder), ``variant`` (random weights from ``seed``, for tests and benchmarks); none of them:
 the embedded default model (``engine/models.py``). All but ``onnx`` run on PyTorch unless
-``runtime`` is ``onnx``. The transports add their own fields (``server/settings.py``).
+``runtime`` is ``onnx``. Streams live in this process unless ``state_store`` names a Redis that
+servers share (``engine/state_store.py``); ``drain_s`` is how long a SIGTERM-ed server says it is
+not ready before it stops. The transports add their own fields (``server/settings.py``).
 """
 
 from __future__ import annotations
@@ -37,6 +39,20 @@ class EngineSettings(BaseSettings):
     max_time_gap_s: float = Field(2.0, gt=0, description="a larger gap between frames resets the memory")
     max_pose_jump_m: float = Field(50.0, gt=0, description="a larger jump of the ego between frames resets the memory")
 
+    # the state store and draining
+    state_store: str | None = Field(
+        None,
+        description="redis://HOST:PORT/DB: keep every stream's state in this Redis, shared by the servers that "
+        "name it, so that any of them takes a stream's next frame (none: streams live in this process only)",
+    )
+    state_store_timeout_s: float = Field(2.0, gt=0, description="seconds a state store call may take (503 beyond)")
+    drain_s: float = Field(
+        0.0,
+        ge=0,
+        description="after SIGTERM, seconds the server answers readiness 503 (draining) while it still serves, "
+        "before it stops taking connections, finishes the frames in flight and flushes the streams' state",
+    )
+
     # batching
     max_batch: int = Field(4, ge=1, description="frames of different streams run together at most")
     max_queue_delay_ms: float = Field(2.0, ge=0, description="how long a batch waits for more frames")
@@ -46,6 +62,13 @@ class EngineSettings(BaseSettings):
     score_threshold: float = Field(0.3, ge=0, le=1, description="default score threshold of detections and map")
     top_k: int = Field(100, ge=0, description="default number of detections and map elements at most")
 
+    # the live viewer
+    viewer: bool = Field(
+        True,
+        description="keep each stream's last frame (images as received, answer) for the live viewer page at / "
+        "(--no-viewer: keep nothing, no page)",
+    )
+
     @model_validator(mode="after")
     def _one_model_source(self) -> EngineSettings:
         given = [name for name in ("onnx", "checkpoint", "variant") if getattr(self, name)]
@@ -53,4 +76,8 @@ class EngineSettings(BaseSettings):
             raise ValueError(f"give one model source, not {' and '.join(given)}")
         if self.onnx and self.runtime == "torch":
             raise ValueError("an .onnx file runs on the onnx runtime only")
+        if self.state_store:
+            from drivemamba.engine.state_store import check_url
+
+            check_url(self.state_store)
         return self

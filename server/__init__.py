@@ -9,6 +9,7 @@ Layered as MLServer is: the transports here, over one data plane over the runtim
 | ``kserve.py``, ``kserve_grpc.py`` | the Open Inference Protocol (KServe v2) over REST and over gRPC |
 | ``settings.py``, ``commands.py`` | ``ServerSettings`` (the engine's and the transports') and ``drivemamba serve`` |
 | ``logs.py`` | JSON-line logs |
+| ``viewer/`` | the live viewer page served at ``/`` (plain JavaScript, no CDN) |
 
 ``python -m drivemamba.server --variant test`` serves a random-weight test model.
 """

@@ -11,6 +11,26 @@ a JSON ``meta`` part; ``score_threshold`` and ``top_k`` as query parameters), ``
 ``/healthz``, ``/readyz``, ``/metrics``, OpenAPI at ``/docs``; and the Open Inference Protocol
 under ``/v2`` (``kserve.py``).
 
+The live viewer (unless ``--no-viewer``): the page at ``/`` (``viewer/``: its HTML with its
+script and style sheet inlined, so that it is one request, under a Content-Security-Policy that
+allows those two and nothing else from outside), and its data: ``GET /v1/viewer/streams`` (the
+streams table: frames, frames/s, the last reset, latency), ``GET /v1/streams/{id}/last`` (the
+last frame's answer, rig and ego path; an ETag, so a poll with ``If-None-Match`` gets 304 until a
+new frame comes) and ``GET /v1/streams/{id}/last/{camera}`` (its image as received; ``?key=``
+names the frame, 404 once a newer one replaced it). With a token set, the page may also be asked
+for as ``/?token=TOKEN`` (a browser cannot send a header when it opens a page), which answers with
+an HttpOnly, SameSite=Strict cookie that opens the page again (a reload); the page's script sends
+the token as a bearer header, which is what every data route wants.
+
+A stream's state moves between servers as one safetensors file (``engine/state_store.py``):
+``GET /v1/streams/{id}/state`` downloads it (``application/octet-stream``), ``PUT
+/v1/streams/{id}/state`` uploads it (201 when the stream is new; 409 ``model_mismatch`` for
+another model's, 422 ``invalid_state`` for anything else). With ``--state-store`` the servers
+that share it hold every stream anyway. On SIGTERM the server drains: readiness goes false at
+once (``/readyz``: 503 ``draining``), it still serves for ``--drain-s`` seconds, then uvicorn
+stops taking connections and finishes the requests in flight, and the lifespan's shutdown waits
+for the frames in flight and flushes every stream's state to the store (if any) before exiting.
+
 Around every request, ``RequestContext`` (plain ASGI, outermost) gives it an ID (the client's
 ``X-Request-ID`` or a new one, echoed back), refuses a body over the limit with 413 before the
 app reads it, checks the bearer token when one is set (all but the health endpoints),
@@ -25,18 +45,26 @@ is no server error: it is logged at info level without a traceback and counted a
 from __future__ import annotations
 
 import asyncio
+import base64
 import contextlib
+import functools
+import hashlib
 import logging
 import re
 import secrets
+import signal
+import threading
 import time
+import urllib.parse
 import uuid
 from collections.abc import AsyncIterator, Callable
+from http.cookies import SimpleCookie
+from pathlib import Path as FilePath
 from typing import Annotated
 
 from fastapi import APIRouter, FastAPI, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import HTMLResponse, JSONResponse, Response
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -67,6 +95,10 @@ PROBE_PATHS = OPEN_PATHS | {"/metrics"}  # logged at debug level only
 REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 DRAIN_FACTOR = 8  # an oversize body up to this many times the limit is read and dropped, so the client sees the 413
 StreamId = Annotated[str, Path(pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$", description="the vehicle stream")]
+CameraName = Annotated[str, Path(pattern=r"^[A-Za-z0-9_.-]{1,64}$", description="a camera of the model")]
+VIEWER_DIR = FilePath(__file__).parent / "viewer"
+VIEWER_PAGE = "/"  # the one path that also takes the token as ?token= (a browser opening a page sends no header)
+VIEWER_COOKIE = "drivemamba_viewer"  # ... or as this cookie, which that answer sets (so that the page reloads)
 ERROR_RESPONSES = {
     status: {"model": ErrorBody, "description": text}
     for status, text in (
@@ -176,10 +208,21 @@ class RequestContext:
             scheme, _, given = headers.get("authorization", "").partition(" ")
             expected = self.token.encode()
             if scheme.lower() != "bearer" or not secrets.compare_digest(given.strip().encode("latin-1"), expected):
+                if scope["path"] == VIEWER_PAGE and scope["method"] in ("GET", "HEAD"):
+                    query = urllib.parse.parse_qs(scope.get("query_string", b"").decode("latin-1"))
+                    cookies = SimpleCookie(headers.get("cookie", ""))
+                    given_tokens = query.get("token", [])
+                    if VIEWER_COOKIE in cookies:
+                        given_tokens.append(cookies[VIEWER_COOKIE].value)
+                    if any(secrets.compare_digest(t.encode("latin-1"), expected) for t in given_tokens):
+                        return None
+                    message = "a bearer token is required: open /?token=TOKEN"
+                else:
+                    message = "a bearer token is required"
                 return error_response(
                     401,
                     "unauthorized",
-                    "a bearer token is required",
+                    message,
                     request_id,
                     {"WWW-Authenticate": "Bearer"},
                     scope["path"],
@@ -239,11 +282,14 @@ def create_app(
             log.info("gRPC (KServe v2) on %s:%d", settings.host, settings.grpc_port)
         loading = asyncio.create_task(_load(plane, on_fatal))
         sweeping = asyncio.create_task(_sweep(plane, min(5.0, settings.idle_timeout_s / 4)))
+        undo_drain_hook = _drain_on_sigterm(plane, settings.drain_s)
         try:
             yield
         finally:
+            undo_drain_hook()
             if grpc_transport is not None:
                 await grpc_transport.stop(settings.graceful_shutdown_s)
+            await plane.drain(timeout_s=max(settings.graceful_shutdown_s, 1.0))
             sweeping.cancel()
             loading.cancel()
             await asyncio.to_thread(plane.close)
@@ -270,6 +316,9 @@ def create_app(
     async def readyz() -> Response:
         if plane.ready:
             return JSONResponse(Health(status="ready").model_dump())
+        if plane.draining:
+            detail = "the server is shutting down: its streams are being flushed"
+            return JSONResponse(Health(status="draining", detail=detail).model_dump(), status_code=503)
         status, detail = ("failed", plane.load_error) if plane.load_error else ("loading", None)
         return JSONResponse(Health(status=status, detail=detail).model_dump(), status_code=503)
 
@@ -320,8 +369,102 @@ def create_app(
         result = await plane.infer(stream_id, parts, meta, options, started=request.state.started, transport="rest")
         return JSONResponse(result)
 
+    @native.get(
+        "/v1/streams/{stream_id}/state",
+        tags=["streams"],
+        response_class=Response,
+        responses={200: {"content": {"application/octet-stream": {}}, "description": "the state (safetensors)"}},
+    )
+    async def get_stream_state(stream_id: StreamId) -> Response:
+        """Download a stream's state (rig, memory, last timestamp and pose) as safetensors bytes, between its frames."""
+        return Response(await plane.snapshot(stream_id), media_type="application/octet-stream")
+
+    @native.put(
+        "/v1/streams/{stream_id}/state",
+        response_model=StreamInfo,
+        tags=["streams"],
+        openapi_extra={
+            "requestBody": {"required": True, "content": {"application/octet-stream": {"schema": {"format": "binary"}}}}
+        },
+    )
+    async def put_stream_state(request: Request, stream_id: StreamId) -> JSONResponse:
+        """Upload a stream's state (from GET .../state of a server of the same model): 201 when the stream is new."""
+        kind = request.headers.get("content-type", "application/octet-stream").split(";", 1)[0].strip().lower()
+        if kind != "application/octet-stream":
+            raise errors.unsupported_media(f"a stream state is application/octet-stream (safetensors), not {kind!r}")
+        info, created = await plane.restore(stream_id, await request.body())
+        return JSONResponse(info.model_dump(), status_code=201 if created else 200)
+
+    # --- the live viewer --------------------------------------------------------------------
+
+    if settings.viewer:
+        _add_viewer_routes(native, plane, settings.token)
+
     app.include_router(native)
     return app
+
+
+def _add_viewer_routes(router: APIRouter, plane: DataPlane, token: str | None) -> None:
+    @router.get("/", response_class=HTMLResponse, include_in_schema=False)  # a page, not an API route
+    async def viewer_page(request: Request) -> Response:
+        """The live viewer: the streams, and the chosen stream's last frame drawn."""
+        html, policy = build_viewer_page()
+        headers = {"Content-Security-Policy": policy, "Cache-Control": "no-store", "X-Content-Type-Options": "nosniff"}
+        response = HTMLResponse(html, headers=headers)
+        if token and request.query_params.get("token") == token:  # checked by RequestContext already
+            secure = request.url.scheme == "https"
+            response.set_cookie(VIEWER_COOKIE, token, path=VIEWER_PAGE, httponly=True, samesite="strict", secure=secure)
+        return response
+
+    @router.get("/v1/viewer/streams", tags=["viewer"])
+    async def viewer_streams() -> JSONResponse:
+        """The viewer's streams table: each stream's info, frames/s, last reset, latency and last frame."""
+        return JSONResponse(plane.viewer_streams(), headers={"Cache-Control": "no-store"})
+
+    @router.get("/v1/streams/{stream_id}/last", tags=["viewer"])
+    async def viewer_last(request: Request, stream_id: StreamId) -> Response:
+        """A stream's last frame: its answer, the rig it ran with and the ego's recent path (ETag: its key)."""
+        body, key = plane.viewer_last(stream_id)
+        etag = f'"{key}"'
+        headers = {"ETag": etag, "Cache-Control": "no-cache"}
+        if etag in (t.strip() for t in request.headers.get("if-none-match", "").split(",")):
+            return Response(status_code=304, headers=headers)
+        return Response(body, media_type="application/json", headers=headers)
+
+    @router.get("/v1/streams/{stream_id}/last/{camera}", tags=["viewer"], response_class=Response)
+    async def viewer_image(
+        stream_id: StreamId,
+        camera: CameraName,
+        key: Annotated[int | None, Query(ge=0, description="the frame (its key in .../last): 404 once gone")] = None,
+    ) -> Response:
+        """A camera's image of a stream's last frame, as it was received (JPEG or PNG)."""
+        data, media_type, last_key = plane.viewer_image(stream_id, camera, key)
+        cache = "private, max-age=3600, immutable" if key is not None else "no-cache"
+        return Response(data, media_type=media_type, headers={"Cache-Control": cache, "ETag": f'"{last_key}"'})
+
+
+@functools.cache
+def build_viewer_page() -> tuple[str, str]:
+    """The viewer's page with its script and style sheet inlined, and a Content-Security-Policy
+    that allows exactly those two (by their hashes), images made by the page and this server."""
+    html = (VIEWER_DIR / "index.html").read_text(encoding="utf-8")
+    script = (VIEWER_DIR / "viewer.js").read_text(encoding="utf-8")
+    style = (VIEWER_DIR / "viewer.css").read_text(encoding="utf-8")
+    if "</script" in script.lower() or "</style" in style.lower():
+        raise ValueError("the viewer's script or style sheet would end its inline element early")
+    link, tag = '<link rel="stylesheet" href="viewer.css">', '<script src="viewer.js"></script>'
+    if link not in html or tag not in html:
+        raise ValueError("viewer/index.html must link viewer.css and viewer.js as the server inlines them")
+    html = html.replace(link, f"<style>\n{style}</style>").replace(tag, f"<script>\n{script}</script>")
+
+    def digest(text: str) -> str:
+        return "'sha256-" + base64.b64encode(hashlib.sha256(text.encode()).digest()).decode() + "'"
+
+    policy = (
+        f"default-src 'none'; script-src {digest(chr(10) + script)}; style-src {digest(chr(10) + style)}; "
+        "img-src 'self' blob: data:; connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
+    )
+    return html, policy
 
 
 async def _read_frame(request: Request) -> tuple[dict[str, bytes], FrameMeta]:
@@ -413,6 +556,33 @@ async def _load(plane: DataPlane, on_fatal: Callable[[], None] | None) -> None:
         log.exception(plane.load_error)
         if on_fatal is not None:
             on_fatal()
+
+
+def _drain_on_sigterm(plane: DataPlane, drain_s: float) -> Callable[[], None]:
+    """Chain a SIGTERM handler before the server's own (uvicorn's): readiness goes false at once,
+    and uvicorn's shutdown (stop taking connections, finish the requests in flight, the lifespan's
+    drain) starts ``drain_s`` later, or at once on a second SIGTERM. Only in the main thread, with
+    a Python handler to chain to; returns what undoes it."""
+    previous = signal.getsignal(signal.SIGTERM)
+    if threading.current_thread() is not threading.main_thread() or not callable(previous):
+        return lambda: None
+    loop = asyncio.get_running_loop()
+
+    def on_sigterm(sig: int, frame) -> None:
+        first = not plane.draining
+        plane.start_drain()
+        if first and drain_s > 0:
+            loop.call_soon_threadsafe(loop.call_later, drain_s, previous, sig, None)
+        else:
+            previous(sig, frame)
+
+    signal.signal(signal.SIGTERM, on_sigterm)
+
+    def undo() -> None:
+        if signal.getsignal(signal.SIGTERM) is on_sigterm:
+            signal.signal(signal.SIGTERM, previous)
+
+    return undo
 
 
 async def _sweep(plane: DataPlane, every_s: float) -> None:

@@ -1,9 +1,10 @@
 """The ``drivemamba serve`` sub-command (also ``python -m drivemamba.server``).
 
 Its flags are made from ``ServerSettings``' fields, one each (``max_streams`` ->
-``--max-streams``), with no defaults of their own: a flag that is not given leaves the field to
-its ``DRIVEMAMBA_*`` variable or its default. uvicorn runs the app in this process; the exit
-status is 1 when the model failed to load.
+``--max-streams``; a boolean, ``viewer``, -> ``--viewer`` and ``--no-viewer``), with no defaults
+of their own: a flag that is not given leaves the field to its ``DRIVEMAMBA_*`` variable or its
+default. uvicorn runs the app in this process; the exit status is 1 when the model failed to
+load.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         options: dict = {"dest": name, "default": argparse.SUPPRESS}
         if typing.get_origin(kind) is typing.Literal:
             options["choices"] = typing.get_args(kind)
+        elif kind is bool:
+            options["action"] = argparse.BooleanOptionalAction  # --viewer / --no-viewer
         elif kind in (int, float):
             options["type"] = kind
         default = "" if field.default is None else f" (default {field.default})"
