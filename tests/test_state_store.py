@@ -11,11 +11,7 @@ restarted) and see Redis down. ``RedisServer`` and the ``redis_server`` fixture 
 from __future__ import annotations
 
 import asyncio
-import os
-import shutil
-import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,74 +32,6 @@ CFG = DriveMambaConfig.variant("test")
 IDENTITY = ModelIdentity.of("test-random-0", "1.0", CFG)
 CODEC = StateCodec(IDENTITY, CFG)
 RIG = (np.tile(np.eye(3, dtype=np.float32), (CFG.num_cameras, 1, 1)), np.tile(np.eye(4, dtype=np.float32), (6, 1, 1)))
-
-
-# --- a real redis-server --------------------------------------------------------------------------
-
-
-def redis_server_binary() -> str:
-    """``redis-server``'s path, installing Debian's package when it is missing and this is root."""
-    found = shutil.which("redis-server")
-    if found is None and hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("apt-get"):
-        subprocess.run(
-            ["apt-get", "install", "-y", "--no-install-recommends", "redis-server"],
-            capture_output=True,
-            timeout=600,
-            check=False,
-        )
-        found = shutil.which("redis-server")
-    if found is None:
-        pytest.skip("no redis-server (and it could not be installed with apt-get install redis-server)")
-    return found
-
-
-class RedisServer:
-    """``redis-server --port PORT --save "" --appendonly no`` in a folder; stop and start again (empty)."""
-
-    def __init__(self, binary: str, folder: Path, port: int) -> None:
-        self.binary, self.folder, self.port = binary, folder, port
-        self.process: subprocess.Popen | None = None
-        self.url = f"redis://127.0.0.1:{port}/0"
-
-    def start(self) -> None:
-        command = [self.binary, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"]
-        with open(self.folder / "redis.log", "a") as log:
-            self.process = subprocess.Popen([*command, "--dir", str(self.folder)], stdout=log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 30
-        while not self._answers():
-            assert self.process.poll() is None, (self.folder / "redis.log").read_text()[-2000:]
-            assert time.monotonic() < deadline, "redis-server never answered"
-            time.sleep(0.05)
-
-    def _answers(self) -> bool:
-        import redis
-
-        try:
-            return bool(redis.Redis(port=self.port, socket_timeout=1).ping())
-        except redis.RedisError:
-            return False
-
-    def stop(self) -> None:
-        if self.process is not None and self.process.poll() is None:
-            self.process.terminate()
-            self.process.wait(30)
-        self.process = None
-
-    def client(self):
-        import redis
-
-        return redis.Redis(port=self.port, socket_timeout=2)
-
-
-@pytest.fixture(scope="module")
-def redis_server(tmp_path_factory, free_port):
-    pytest.importorskip("redis", reason="the state store needs redis-py (pip install redis)")
-    server = RedisServer(redis_server_binary(), tmp_path_factory.mktemp("redis"), free_port())
-    server.start()
-    try:
-        yield server
-    finally:
-        server.stop()
 
 
 # --- the format ---------------------------------------------------------------------------------

@@ -31,8 +31,6 @@ import pytest
 from drivemamba.core.config import DriveMambaConfig
 from drivemamba.core.rig import camera_rig
 
-from .test_state_store import RedisServer, redis_server_binary
-
 TOKEN = "state-token"
 CFG = DriveMambaConfig.variant("test")
 FRAMES = 8
@@ -88,17 +86,6 @@ def stop(server: Server) -> None:
         except subprocess.TimeoutExpired:
             server.process.kill()
             server.process.wait()
-
-
-@pytest.fixture(scope="module")
-def redis_server(tmp_path_factory, free_port):
-    pytest.importorskip("redis", reason="the state store needs redis-py (pip install redis)")
-    server = RedisServer(redis_server_binary(), tmp_path_factory.mktemp("redis"), free_port())
-    server.start()
-    try:
-        yield server
-    finally:
-        server.stop()
 
 
 @pytest.fixture(scope="module")
