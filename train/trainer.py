@@ -573,12 +573,15 @@ def _truncate_log(path: Path, step: int) -> None:
         csv.writer(f).writerows(kept)
 
 
-def plot_loss_curve(log: Path, out: Path) -> None:
-    """The loss (and each task's share) against the step, as a PNG; nothing without a log."""
+def plot_loss_curve(log: Path, out: Path, window: int = 50) -> None:
+    """The loss (and each task's share) against the step, as a PNG; nothing without a log. Each
+    curve is a centred moving mean over ``window`` steps (scipy's uniform filter; per-step
+    values swing by 2x with the scenes a batch holds), the total's raw values faint behind it."""
     rows = read_log(log)
     if not rows:
         return
     import matplotlib
+    from scipy.ndimage import uniform_filter1d
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -586,18 +589,24 @@ def plot_loss_curve(log: Path, out: Path) -> None:
     steps = [r["step"] for r in rows]
     groups = {
         "total": ("loss",),
-        "detection": ("det_cls", "det_box"),
+        "detection": ("det_cls", "det_box", "dn_cls", "dn_box", "proposal_cls", "proposal_offset"),
         "map": ("map_cls", "map_pts"),
         "depth": ("depth",),
         "motion": ("motion_reg", "motion_cls"),
         "planning": ("plan_reg", "plan_collision", "plan_boundary", "plan_direction"),
     }
+    size = max(1, min(window, len(rows)))
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    total = np.array([r["loss"] for r in rows])
+    ax.plot(steps, total, color="C0", alpha=0.2, linewidth=0.6)
     for label, names in groups.items():
-        ax.plot(steps, [sum(r[n] for n in names) for r in rows], label=label, linewidth=1.5 if label == "total" else 1)
+        values = np.array([sum(r.get(n, 0.0) for n in names) for r in rows])
+        smooth = uniform_filter1d(values, size=size, mode="nearest")
+        ax.plot(steps, smooth, label=label, linewidth=1.8 if label == "total" else 1.1)
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("loss (weighted, summed over blocks)")
+    ax.set_title(f"training loss, moving mean over {size} steps (raw total faint)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
