@@ -172,7 +172,7 @@ def write_outputs(run: ReplayRun, drives: list[Drive], out: str | Path, render_s
     """results.json, submission.json, metrics.json and the rendering; returns the metrics report."""
     from drivemamba.clients.render import render_scene as render
     from drivemamba.eval.evaluate import detection_submission, evaluate_results, write_json
-    from drivemamba.eval.offline import TIMING_STAGES, latency_summary
+    from drivemamba.eval.report import TIMING_STAGES, latency_summary
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -229,7 +229,7 @@ def run_replay_command(args: argparse.Namespace) -> int:
     from drivemamba.data.dataset import DriveLogDataset
     from drivemamba.data.drives import drives as read_drives
     from drivemamba.data.nuscenes_format import VERSION
-    from drivemamba.eval.offline import format_report, resolve_split
+    from drivemamba.eval.report import format_report, resolve_split
 
     try:
         with DriveMambaClient(args.server, token=args.token) as client:

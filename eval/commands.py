@@ -23,7 +23,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         print("drivemamba eval: --data DIR is needed (or name a job: drivemamba eval baselines ...)", file=sys.stderr)
         return 2
     from drivemamba.eval.evaluate import write_json
-    from drivemamba.eval.offline import BaselineDataError, baseline_train_folder, evaluate_model, format_report
+    from drivemamba.eval.offline import BaselineDataError, baseline_train_folder, evaluate_model
+    from drivemamba.eval.report import format_report
 
     try:  # before the model loads: a folder the baselines cannot train on fails at once
         if not args.no_baselines:
