@@ -254,39 +254,16 @@ def metric_sums(text: str) -> dict[str, float]:
 
 
 @contextlib.contextmanager
-def serving(flags: list[str]) -> Iterator[str]:
-    """``python -m drivemamba.server`` on a free port, once it is ready: its URL."""
-    import socket
+def serving(flags: dict[str, str]) -> Iterator[str]:
+    """``python -m drivemamba.server`` on a free port (``bench.server.serve``), once it is ready:
+    its URL."""
+    from drivemamba.bench.server import serve, wait_ready
 
-    import httpx
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {k: v for k, v in os.environ.items() if not k.startswith("DRIVEMAMBA_")}
-    log = tempfile.TemporaryFile()
-    command = [sys.executable, "-m", "drivemamba.server", "--port", str(port), "--grpc-port", "0", *flags]
-    process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 300
-        while True:
-            if process.poll() is not None or time.monotonic() > deadline:
-                log.seek(0)
-                raise RuntimeError(f"the server did not get ready:\n{log.read().decode()[-3000:]}")
-            with contextlib.suppress(httpx.TransportError):
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
-            time.sleep(0.3)
-        yield url
-    finally:
-        process.terminate()
-        try:
-            process.wait(30)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-        log.close()
+    with tempfile.TemporaryDirectory(prefix="drivemamba-bench-viewer-") as folder:
+        log = Path(folder) / "server.log"
+        with serve(flags, log) as (url, process):
+            wait_ready(url, process, log)
+            yield url
 
 
 async def _load_window(url: str, streams: int, duration_s: float, seed: int, page: Chromium | None) -> dict:
@@ -424,9 +401,9 @@ def estimate_share(window: dict, costs: dict[str, float], record_s: float) -> di
 
 
 def run(variant: str, streams: int, duration_s: float, seed: int, threads: int | None, repeats: int) -> dict:
-    flags = ["--variant", variant, "--max-streams", str(max(64, streams))]
+    flags = {"--variant": variant, "--max-streams": str(max(64, streams))}
     if threads:
-        flags += ["--threads", str(threads)]
+        flags["--threads"] = str(threads)
     with serving(flags) as url:
         baseline = asyncio.run(_load_window(url, streams, duration_s, seed, None))
         with Chromium() as browser:
