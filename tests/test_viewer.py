@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import argparse
 import base64
+import contextlib
 import hashlib
 import json
 import re
 import time
 import tomllib
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -64,14 +66,20 @@ def post_frame(client: TestClient, stream: str, index: int, parts: dict[str, byt
     return response.json()
 
 
-@pytest.fixture(scope="module")
-def client():
-    settings = ServerSettings(variant="test", grpc_port=0, warmup_frames=0, token=TOKEN)
+@contextlib.contextmanager
+def ready_client(settings: ServerSettings) -> Iterator[TestClient]:
+    """The app of ``settings`` in a TestClient, once its model is loaded (/readyz 200)."""
     with TestClient(create_app(settings)) as client:
         deadline = time.monotonic() + 120
         while client.get("/readyz").status_code != 200:
             assert time.monotonic() < deadline
             time.sleep(0.05)
+        yield client
+
+
+@pytest.fixture(scope="module")
+def client():
+    with ready_client(ServerSettings(variant="test", grpc_port=0, warmup_frames=0, token=TOKEN)) as client:
         yield client
 
 
@@ -167,12 +175,7 @@ def test_the_last_frame_its_answer_images_and_figures_are_kept(client):
 
 
 def test_no_viewer_keeps_nothing_and_serves_no_page():
-    settings = ServerSettings(variant="test", grpc_port=0, warmup_frames=0, viewer=False)
-    with TestClient(create_app(settings)) as client:
-        deadline = time.monotonic() + 120
-        while client.get("/readyz").status_code != 200:
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+    with ready_client(ServerSettings(variant="test", grpc_port=0, warmup_frames=0, viewer=False)) as client:
         assert client.get("/").status_code == 404
         assert client.get("/v1/viewer/streams").status_code == 404
         assert client.put("/v1/streams/quiet", json=rig_body()).status_code == 201
