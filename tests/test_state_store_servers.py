@@ -12,6 +12,7 @@ Redis outage and the drain come last.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -19,6 +20,7 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -88,18 +90,24 @@ def stop(server: Server) -> None:
             server.process.wait()
 
 
+@contextlib.contextmanager
+def started(folder: Path, flags: dict[str, dict[str, str]], free_port) -> Iterator[dict[str, Server]]:
+    """One server process per name with its flags, all ready; stopped on exit."""
+    servers = {name: launch(name, folder, f, free_port) for name, f in flags.items()}
+    try:
+        wait_ready(list(servers.values()))
+        yield servers
+    finally:
+        for server in servers.values():
+            stop(server)
+
+
 @pytest.fixture(scope="module")
 def servers(redis_server, tmp_path_factory, free_port) -> dict[str, Server]:
-    folder = tmp_path_factory.mktemp("servers")
     store = {"--state-store": redis_server.url}
     flags = {"A": store, "B": store | {"--drain-s": "1.5"}, "C": store}
-    started = {name: launch(name, folder, f, free_port) for name, f in flags.items()}
-    try:
-        wait_ready(list(started.values()))
-        yield started
-    finally:
-        for server in started.values():
-            stop(server)
+    with started(tmp_path_factory.mktemp("servers"), flags, free_port) as servers:
+        yield servers
 
 
 # --- frames -------------------------------------------------------------------------------------

@@ -14,19 +14,13 @@ import pytest
 from drivemamba.core.config import DriveMambaConfig
 from drivemamba.engine.state_store import ModelIdentity, StateCodec
 
-from .test_state_store_servers import CFG, Server, answer, launch, register, send, stop, uninterrupted, wait_ready
+from .test_state_store_servers import CFG, Server, answer, register, send, started, uninterrupted
 
 
 @pytest.fixture(scope="module")
 def servers(tmp_path_factory, free_port) -> dict[str, Server]:
-    folder = tmp_path_factory.mktemp("servers")
-    started = {name: launch(name, folder, {}, free_port) for name in ("D", "E")}
-    try:
-        wait_ready(list(started.values()))
-        yield started
-    finally:
-        for server in started.values():
-            stop(server)
+    with started(tmp_path_factory.mktemp("servers"), {"D": {}, "E": {}}, free_port) as servers:
+        yield servers
 
 
 def test_a_snapshot_moves_a_stream_between_servers_without_redis(servers):
