@@ -407,7 +407,8 @@ def test_the_object_weighted_depth_loss_weighs_only_the_tokens_on_an_object():
         targets = FrameTargets(**{**targets.__dict__, "boxes": boxes, "labels": torch.tensor([0]), "depth": depth})
         for weight in (1.0, 10.0):
             fn = DriveMambaLoss(cfg, depth_object_weight=weight)
-            loss[name, weight] = float(fn._depth(outputs["depth_logits"], [targets], outputs).detach())
+            owners = fn._owners_at_true_depth(outputs, [targets])
+            loss[name, weight] = float(fn._depth(outputs["depth_logits"], [targets], owners).detach())
     assert loss["behind", 1.0] == pytest.approx(loss["behind", 10.0])  # no token on an object: unweighted
     assert loss["ahead", 1.0] == pytest.approx(loss["behind", 1.0])
     assert loss["ahead", 10.0] != pytest.approx(loss["ahead", 1.0], rel=1e-4)

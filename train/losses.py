@@ -397,10 +397,13 @@ class DriveMambaLoss:
             if denoising is not None:
                 dn_cls, dn_box = self._denoising(block, targets, denoising)
                 terms["dn_cls"], terms["dn_box"] = terms["dn_cls"] + dn_cls, terms["dn_box"] + dn_box
+        owners = None  # each token's object at its true depth, found once for the two losses that use it
+        if "proposal_logits" in outputs or self.depth_object_weight != 1.0:
+            owners = self._owners_at_true_depth(outputs, targets)
         if "depth_logits" in outputs:
-            terms["depth"] = self._depth(outputs["depth_logits"], targets, outputs)
+            terms["depth"] = self._depth(outputs["depth_logits"], targets, owners)
         if "proposal_logits" in outputs:
-            terms["proposal_cls"], terms["proposal_offset"] = self._proposals(outputs, targets)
+            terms["proposal_cls"], terms["proposal_offset"] = self._proposals(outputs, targets, owners)
 
         weighted = {name: getattr(w, name) * value for name, value in terms.items()}
         total = torch.stack(list(weighted.values())).sum()
@@ -551,26 +554,42 @@ class DriveMambaLoss:
             )
         return cls / max(positives, 1), box / max(positives, 1)
 
-    def _proposals(self, outputs: Mapping[str, Tensor], targets: list[FrameTargets]) -> tuple[Tensor, Tensor]:
+    def _owners_at_true_depth(
+        self, outputs: Mapping[str, Tensor], targets: list[FrameTargets]
+    ) -> list[Tensor | None]:
+        """Per batch row, each sensor token's object [G]: the box whose widened footprint holds the
+        token's 3D point at its ground-truth depth (``proposal_targets``; -1 for none, or a token
+        without a depth), or None for a row without depth maps (or outputs without the rays)."""
+        cfg = self.cfg
+        if "sensor_rays" not in outputs:
+            return [None] * len(targets)
+        owners: list[Tensor | None] = []
+        for b, gt in enumerate(targets):
+            if gt.depth is None:
+                owners.append(None)
+                continue
+            depth = token_depths(gt.depth.float(), (cfg.feature_height, cfg.feature_width)).reshape(-1, 1)
+            seen = torch.isfinite(depth)
+            points = outputs["sensor_origins"][b] + outputs["sensor_rays"][b] * torch.where(seen, depth, 0.0)
+            where = torch.where(seen, points[:, :2].detach(), torch.full_like(points[:, :2], math.inf))
+            owners.append(proposal_targets(where, gt.boxes.float()))
+        return owners
+
+    def _proposals(
+        self, outputs: Mapping[str, Tensor], targets: list[FrameTargets], owners: list[Tensor | None]
+    ) -> tuple[Tensor, Tensor]:
         """Focal loss of the sensor tokens' class scores and L1 of the positives' centre offsets
         (from the token's predicted point), each per positive token. A token's object is found
         where its ground-truth depth puts it (``proposal_targets``), or, for frames without depth
         maps, its predicted depth: with the predicted depth of a model in training, most tokens
         that see an object land behind or before it and would be taught that they see nothing."""
-        cfg = self.cfg
         logits, offsets = outputs["proposal_logits"], outputs["proposal_offsets"]  # [B, G, K], [B, G, 2]
         points = outputs["sensor_points"][..., :2]
         labels = torch.zeros_like(logits)
         offset_l1, positives = offsets.sum() * 0.0, 0  # a gradient (zero) even without positives, for DDP
         for b, gt in enumerate(targets):
             box = gt.boxes.float()
-            where = points[b]
-            if gt.depth is not None and "sensor_rays" in outputs:
-                depth = token_depths(gt.depth.float(), (cfg.feature_height, cfg.feature_width)).reshape(-1, 1)
-                seen = torch.isfinite(depth)
-                true_points = outputs["sensor_origins"][b] + outputs["sensor_rays"][b] * torch.where(seen, depth, 0.0)
-                where = torch.where(seen, true_points[:, :2], torch.full_like(where, math.inf))
-            owner = proposal_targets(where, box)
+            owner = owners[b] if owners[b] is not None else proposal_targets(points[b], box)
             tokens = (owner >= 0).nonzero().squeeze(1)
             if len(tokens):
                 labels[b, tokens, gt.labels[owner[tokens]]] = 1.0
@@ -581,7 +600,7 @@ class DriveMambaLoss:
         return cls / max(positives, 1), offset_l1 / max(positives, 1)
 
     def _depth(
-        self, depth_logits: Tensor, targets: list[FrameTargets], outputs: Mapping[str, Tensor] | None = None
+        self, depth_logits: Tensor, targets: list[FrameTargets], owners: list[Tensor | None] | None = None
     ) -> Tensor:
         """Cross-entropy of the depth bins over the tokens with a ground-truth depth; the tokens
         whose ground-truth 3D point lies in an object's box weigh ``depth_object_weight``."""
@@ -595,16 +614,12 @@ class DriveMambaLoss:
         logits = depth_logits[rows].flatten(0, 1)  # [B' * Ncam, D, h, w]
         if not (bins >= 0).any():
             return depth_logits.sum() * 0.0
-        if self.depth_object_weight == 1.0 or outputs is None or "sensor_rays" not in outputs:
+        if self.depth_object_weight == 1.0 or owners is None or all(owners[b] is None for b in rows):
             return F.cross_entropy(logits, bins.flatten(0, 1), ignore_index=-1)
         per_token = F.cross_entropy(logits, bins.flatten(0, 1), ignore_index=-1, reduction="none")  # [B'Ncam, h, w]
         weight = torch.ones_like(per_token)
         for i, b in enumerate(rows):
-            depth = token_depths(gt[i], (h, w)).reshape(-1, 1)  # [Ncam * h * w, 1], inf where none
-            seen = torch.isfinite(depth)
-            points = outputs["sensor_origins"][b] + outputs["sensor_rays"][b] * torch.where(seen, depth, 0.0)
-            where = torch.where(seen, points[:, :2], torch.full_like(points[:, :2], math.inf))
-            on_object = (proposal_targets(where.detach(), targets[b].boxes.float()) >= 0).view(-1, h, w)
+            on_object = (owners[b] >= 0).view(-1, h, w)  # [Ncam, h, w]
             weight[i * cfg.num_cameras : (i + 1) * cfg.num_cameras][on_object] = self.depth_object_weight
         weight = weight * (bins.flatten(0, 1) >= 0)
         return (per_token * weight).sum() / weight.sum().clamp(min=1.0)
