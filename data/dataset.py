@@ -43,8 +43,9 @@ import numpy as np
 
 from drivemamba.core.frame import build_frame
 from drivemamba.core.geometry import resample_polyline
-from drivemamba.core.rig import CAMERAS, DEFAULT_HEIGHT, DEFAULT_WIDTH
+from drivemamba.core.rig import DEFAULT_HEIGHT, DEFAULT_WIDTH
 from drivemamba.core.vocabulary import (
+    CAMERAS,
     CAN_BUS_FIELDS,
     DETECTION_CLASSES,
     DETECTION_RANGE,

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drivemamba.core.rig import CAMERAS, DEFAULT_HEIGHT, DEFAULT_WIDTH, Camera, camera_rig
-from drivemamba.core.vocabulary import CAN_BUS_FIELDS, COMMANDS, MAP_RANGE
+from drivemamba.core.rig import DEFAULT_HEIGHT, DEFAULT_WIDTH, Camera, camera_rig
+from drivemamba.core.vocabulary import CAMERAS, CAN_BUS_FIELDS, COMMANDS, MAP_RANGE
 from drivemamba.data import nuscenes_format as nf
 from drivemamba.data.world import (
     EGO_FUTURE_STEPS,

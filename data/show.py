@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drivemamba.core.rig import CAMERAS, box_corners
-from drivemamba.core.vocabulary import DETECTION_CLASSES, MAP_CLASSES
+from drivemamba.core.rig import box_corners
+from drivemamba.core.vocabulary import CAMERAS, DETECTION_CLASSES, MAP_CLASSES
 from drivemamba.data.dataset import DriveLogDataset
 
 # BGR colours per class.

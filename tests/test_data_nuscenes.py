@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from drivemamba.cli import main
-from drivemamba.core.rig import CAMERAS, camera_rig
-from drivemamba.core.vocabulary import CAN_BUS_FIELDS
+from drivemamba.core.rig import camera_rig
+from drivemamba.core.vocabulary import CAMERAS, CAN_BUS_FIELDS
 from drivemamba.data import nuscenes_format as nf
 from drivemamba.data.generate import GenerateOptions, generate
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivemamba.core.rig import CAMERAS, box_corners, camera_rig, transform_points, yaw_rotation
+from drivemamba.core.rig import box_corners, camera_rig, transform_points, yaw_rotation
+from drivemamba.core.vocabulary import CAMERAS
 from drivemamba.data.render import ego_to_world_matrix, render_keyframe, scene_lighting
 from drivemamba.data.world import Agent, EgoState, Keyframe, MapLine, SceneLog
 
